@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from servo_loop import record as R
 from servo_loop.drive import Status
 
 AXES = (("x_mm", 1e3), ("y_mm", 1e3), ("z_mm", 1e3), ("alpha_deg", 180 / np.pi), ("beta_deg", 180 / np.pi),

@@ -19,7 +19,6 @@ Sections:
 
 from __future__ import annotations
 
-import math
 import os
 import subprocess
 import sys

@@ -1,6 +1,5 @@
 """Injected faults, each provoked in deterministic simulation; the supervisor's reaction asserted."""
 
-import math
 
 import numpy as np
 import pytest

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from hil.disturbance import csv_disturbance, paper_base_motion, paper_forces
-from hil.plant import BRAKED, QUICK_STOP, TORQUE, Plant, PlantConfig
+from hil.plant import BRAKED, TORQUE, Plant
 from hil.sim_drive import SimulatedDrive
 from servo_loop.drive import DriveState, EncoderSample, Status
 from spm_model import ParameterError, PlatformModel
@@ -134,7 +134,7 @@ def test_quick_stop_decelerates_then_holds():
     speeds = []
     for i in range(1500):
         t += 1_000_000
-        st = drive.read(t, s)
+        drive.read(t, s)
         assert drive.write(hold, t) & Status.NOT_ENABLED
         speeds.append(np.abs(plant.leg_rates(ld)).max())
         if drive.state == DriveState.SWITCH_ON_DISABLED:
