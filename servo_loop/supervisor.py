@@ -13,7 +13,8 @@ frozen encoder         a leg's count unchanged ``frozen_encoder_s`` while its   
 leg soft limits        a measured leg within ``soft_margin_m`` of the stroke         0.3 mm
 leg speed              a measured leg rate above ``max_leg_speed_mps``               0.6 m/s
 tracking error         a leg's error above ``max_tracking_error_m``                  25 mm
-force saturation       a command beyond the drive's peak for ``saturation_s``        50 ms
+force saturation       commands beyond the drive's peak in ``saturation_s`` worth   50 ms (50
+                       of consecutive ticks (a stall between them does not count)   ticks)
 snapshot age           the dynamics in use older than ``max_snapshot_age_ms``        10 s
 =====================  ==========================================================  ==============
 
@@ -127,7 +128,8 @@ class Supervisor:
         self._prev_counts = np.zeros(6, dtype=np.int64)
         self._primed = False
         self._frozen_since = np.full(6, np.nan)
-        self._sat_since = None
+        self._sat_ticks = 0  # consecutive ticks whose previous command the drive clipped
+        self._sat_limit_ticks = max(1, int(round(limits.saturation_s / period_s)))
         self._out = np.zeros(3)
         self._last_misses = 0
         self._stopping = False
@@ -184,14 +186,17 @@ class Supervisor:
             self._breach(loop, int(self._out[0]), int(self._out[1]), float(self._out[2]), t_s, wake)
             return u
         self._primed = True
+        # Counted in ticks, not wall time: after a stall of the machine the controller catches up
+        # with a burst of large commands, and the stall itself (one held command) is not sustained
+        # control effort. Measured in a soak: a 76 ms stall with one clipped command before and
+        # after it read as 80 ms of saturation.
         if loop.last_write_status & _LIMITED:  # the drive clipped the previous command
-            if self._sat_since is None:
-                self._sat_since = t_s
-            elif t_s - self._sat_since > L.saturation_s:
+            self._sat_ticks += 1
+            if self._sat_ticks > self._sat_limit_ticks:
                 self._breach(loop, 8, int(np.argmax(np.abs(u))), float(np.abs(u).max()), t_s, wake)
                 return u
         else:
-            self._sat_since = None
+            self._sat_ticks = 0
         age_ms = (s.sample_time_ns - loop.dyn.state_sample_time_ns) * 1e-6
         if age_ms > L.max_snapshot_age_ms:
             self._breach(loop, 9, -1, age_ms, t_s, wake)

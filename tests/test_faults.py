@@ -74,6 +74,27 @@ def test_sustained_force_saturation_is_caught():
     _assert_quick_stopped(*r, loop.supervisor.describe()["reason"], 1.0)
 
 
+def test_saturation_across_a_stall_is_counted_in_ticks_not_wall_time():
+    # a 1.5 kN push for 30 ms saturates the legs; a 30 ms stall of the machine falls at its end,
+    # and the catch-up after it saturates again. In wall time the clipped commands span more than
+    # the 50 ms limit; as control effort they are fewer than 50 ticks, and the run goes on.
+    clk = VirtualClock()
+    clk.add_stall(990_000_000, 30_000_000)
+    setup = SimulationSetup(RunOptions(duration_s=2.0, disturbance="none"))
+    z, p = [0] * 9, [1500] + [0] * 8
+    setup.disturbance = Disturbance("push", table_t=[0, 0.96, 0.9601, 0.99, 0.9901, 10], table_v=[z, z, p, p, z, z])
+    loop, stats, c, legs, hard = _run(clock=clk, setup=setup)
+    clipped = (c["write_status"].astype(int) & 4) > 0
+    ticks = np.flatnonzero(clipped)
+    run = ticks[ticks >= ticks[np.searchsorted(c["t_s"][ticks], 0.95)]]  # the clipped commands around the stall
+    assert np.all(np.diff(run) == 1)  # consecutive ticks
+    span_s = c["t_s"][run[-1]] - c["t_s"][run[0]]
+    assert span_s > loop.supervisor.lim.saturation_s  # a wall-time rule would have stopped the platform
+    assert run.size < loop.supervisor.lim.saturation_s / 1e-3
+    assert loop.supervisor.describe()["reason"] == "ok" and stats.deadline_misses == 30
+    assert c["t_s"][-1] == pytest.approx(2.0)
+
+
 def test_a_50_ms_servo_stall_is_survived_counted_and_recovered_from():
     clk = VirtualClock()
     clk.add_stall(1_000_000_000, 50_000_000)
