@@ -31,7 +31,9 @@ def rss_mb(pid: int) -> float | None:
 
 
 def soak(minutes: float, out_dir: Path | None = None, controller: str = "enhanced", trajectory: str = "aggressive",
-         sample_s: float = 10.0, log=lambda s: None) -> dict:
+         sample_s: float = 10.0, disturbance: str = "none", log=lambda s: None) -> dict:
+    """Run the soak and return its report (see the module docstring; ``completed`` is False when
+    the servo stopped before ``minutes``, e.g. on a supervisor breach, whose reason is reported)."""
     duration = float(minutes) * 60.0
     series: dict[str, list] = {"t_s": [], "servo": [], "dynamics_server": []}
     t_start = {"t": None}
@@ -47,7 +49,8 @@ def soak(minutes: float, out_dir: Path | None = None, controller: str = "enhance
             for role in ("servo", "dynamics_server"):
                 series[role].append(rss_mb(pids[role]))
 
-    opts = LaunchOptions(controller=controller, trajectory=trajectory, duration_s=duration, plots=False,
+    opts = LaunchOptions(controller=controller, trajectory=trajectory, disturbance=disturbance, duration_s=duration,
+                         plots=False,
                          record_every=10, out_dir=str(out_dir) if out_dir else None)
     s = launch(opts, log=log, watch=watch)
     run = Path(s["run_dir"])
@@ -77,9 +80,15 @@ def soak(minutes: float, out_dir: Path | None = None, controller: str = "enhance
         return {"start_mb": v[0] if v else None, "end_mb": v[-1] if v else None,
                 "growth_mb": (v[-1] - v[0]) if len(v) >= 2 else None}
 
+    ran_s = float(c["t_s"][-1]) if c["t_s"].size else 0.0
+    # the record keeps one tick in ten: the last kept row is within 10 ms of the end
+    completed = s.get("supervisor") is None and ran_s >= duration - 0.05
     half = len(per_min) // 2
     return {
         "minutes": minutes,
+        "ran_minutes": ran_s / 60.0,
+        "completed": completed,
+        "disturbance": disturbance,
         "run_dir": str(run),
         "exit_codes": s["exit_codes"],
         "left_running": s.get("left_running"),

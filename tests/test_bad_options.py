@@ -160,6 +160,7 @@ BAD_VALUES: dict[tuple[str, str], list] = {
     ("launch", "--publish-delay"): DELAY[:2],
     ("launch", "--extra-compute"): DELAY[2:3],
     ("launch", "--rt-cpus"): ["a,b", "-1", "0,4096"],
+    ("launch", "--spin-us"): ["-1", "nan", "abc"],
     ("launch", "--namespace"): NAMESPACE_SHORT,
     ("launch", "--auth-file"): AUTH_SHORT,
     ("servo", "--run-dir"): ["{FIX}/missing_dir", "{FIX}/a_file.txt", "{FIX}/empty_dir"],
@@ -187,6 +188,7 @@ BAD_VALUES: dict[tuple[str, str], list] = {
     # paper: defined for 10 s, not for --minutes 10
     ("soak", "--trajectory"): ["{FIX}/bad_row.csv", "{FIX}/binary.csv", "paper"],
     ("soak", "--out"): OUT_DIR,
+    ("soak", "--disturbance"): DIST_SHORT,
     ("sweep", "--out"): OUT_DIR,
     ("sweep", "--controllers"): [V("enhanced,lqr", expect="lqr"), ""],
     ("sweep", "--trajectories"): [V("paper,{FIX}/missing.csv", expect="{FIX}/missing.csv"), "{FIX}/stroke.csv"],
@@ -232,6 +234,7 @@ CONFIG_CASES = [
     ("rt-string", {**_SC, "rt": "x"}, ["rt", "'x'"]),
     ("rt-unknown-key", {**_SC, "rt": {"bogus": 1}}, ["rt", "bogus"]),
     ("rt-priority", {**_SC, "rt": {"priority": 500}}, ["priority", "500"]),
+    ("rt-spin-negative", {**_SC, "rt": {"spin_us": -1}}, ["spin", "-1"]),
     ("stale-after-negative", {**_SC, "stale_after_ms": -1}, ["stale_after_ms", "-1"]),
     ("record-every-zero", {**_SC, "record_every": 0}, ["record_every", "0"]),
     ("autostart-string", {**_SC, "autostart": "yes"}, ["autostart", "yes"]),

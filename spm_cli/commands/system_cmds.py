@@ -44,6 +44,9 @@ def add_launch_options(p) -> None:
                                                      "affinity, mlockall, gc freeze")
     p.add_argument("--rt-priority", type=_number("--rt-priority", 1, 99, "", integer=True), default=80)
     p.add_argument("--rt-cpus", default="", help="comma-separated CPUs for the servo loop with --rt")
+    p.add_argument("--spin-us", type=_number("--spin-us", 0, 1e9, "us"), default=None,
+                   help="spin before each 1 ms deadline, sleep before that (default: the whole period; 300 with "
+                        "--rt, where a whole-period spin would be throttled by the kernel)")
     p.add_argument("--namespace", default=None, help="zenoh key namespace (default: a fresh one per run)")
     p.add_argument("--auth-file", default=None, help="JSON security settings (zenoh user/password, TLS) for "
                                                      "multi-host use")
@@ -66,7 +69,7 @@ def launch_options(args):
     return LaunchOptions(**{**run_fields(args), "dynamics_timing": args.dynamics_timing,
                             "publish_delay": args.publish_delay, "drop_probability": float(args.drop_probability),
                             "extra_compute": args.extra_compute, "rt": args.rt, "rt_priority": int(args.rt_priority),
-                            "rt_cpus": cpus, "namespace": args.namespace, "auth_file": args.auth_file,
+                            "rt_cpus": cpus, "spin_us": args.spin_us, "namespace": args.namespace, "auth_file": args.auth_file,
                             "plots": not args.no_plots})
 
 
@@ -204,6 +207,9 @@ class Soak:
                        help="how long (default 10)")
         p.add_argument("--controller", default="enhanced", choices=["conventional", "enhanced", "pid"])
         p.add_argument("--trajectory", default="aggressive", help="a periodic trajectory (default aggressive)")
+        p.add_argument("--disturbance", default="none", metavar="forces|base-motion|none|FILE.csv",
+                       help="default none: the looping aggressive trajectory with (22.a) at its worst phase needs "
+                            "~810 N by inverse dynamics, beyond the 720 N peak (docs/experiments.md)")
         p.add_argument("--sample", type=_number("--sample", 1, 600, "s"), default=10.0,
                        help="resident-memory sampling period (s)")
         p.add_argument("--out", default=None, metavar="DIR", help="run directory")
@@ -227,18 +233,19 @@ class Soak:
             raise ParameterError("--trajectory", args.trajectory, f"cannot run for --minutes {args.minutes:g}: "
                                                                   f"{e.allowed}") from None
         res = soak(args.minutes, Path(args.out) if args.out else None, args.controller, args.trajectory, args.sample,
-                   log=lambda m: print(m, file=__import__("sys").stderr))
+                   disturbance=args.disturbance, log=lambda m: print(m, file=__import__("sys").stderr))
         if args.json:
             emit_json({k: v for k, v in res.items() if k != "rss_series_mb"})
         else:
-            print(f"soak {args.minutes:g} min: exit codes {res['exit_codes']}, left running "
-                  f"{res['left_running'] or 'nothing'}")
+            print(f"soak {args.minutes:g} min: ran {res['ran_minutes']:.2f} min "
+                  f"({'completed' if res['completed'] else 'NOT completed: ' + str(res['supervisor'])}), "
+                  f"exit codes {res['exit_codes']}, left running {res['left_running'] or 'nothing'}")
             for role, r in res["rss"].items():
                 print(f"  {role:16s} RSS {r['start_mb']:.1f} -> {r['end_mb']:.1f} MB (growth {r['growth_mb']:+.1f} MB)")
             print(f"  deadline misses per minute: {res['deadline_misses_per_minute']} "
                   f"(trend {res['misses_trend_per_minute2']} per min^2)")
             print(f"  snapshots: {res['snapshots']}")
-        ok = res["exit_codes"] == {"servo": 0, "dynamics_server": 0} and not res["left_running"]
+        ok = res["exit_codes"] == {"servo": 0, "dynamics_server": 0} and not res["left_running"] and res["completed"]
         return 0 if ok else 1
 
 
