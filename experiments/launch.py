@@ -51,6 +51,7 @@ class LaunchOptions(RunConfig):
     rt: bool = False
     rt_priority: int = 80
     rt_cpus: tuple = ()
+    spin_us: float | None = None  # see servo_loop.rt: None = whole period, or 300 us with --rt
     namespace: str | None = None  # default: a fresh one per run, so parallel runs never cross-talk
     auth_file: str | None = None
     ready_timeout_s: float = 120.0
@@ -66,7 +67,7 @@ class LaunchOptions(RunConfig):
         DelayModel.parse(self.extra_compute, "--extra-compute")
         if not (isinstance(self.drop_probability, (int, float)) and 0 <= self.drop_probability <= 1):
             raise ParameterError("--drop-probability", self.drop_probability, "must be a probability in [0, 1]")
-        RtSettings(enabled=self.rt, priority=self.rt_priority, cpus=tuple(self.rt_cpus))
+        RtSettings(enabled=self.rt, priority=self.rt_priority, cpus=tuple(self.rt_cpus), spin_us=self.spin_us)
         if self.namespace is not None:
             from protocol.keys import validate_namespace
 
@@ -174,7 +175,7 @@ def launch(opts: LaunchOptions, log=lambda s: print(s, file=sys.stderr), watch=N
     base = {f.name for f in dataclasses.fields(RunConfig)}
     run_cfg = {k: v for k, v in dataclasses.asdict(opts).items() if k in base}
     servo_cfg = ServoProcessConfig(run=run_cfg, namespace=ns, rt={"enabled": opts.rt, "priority": opts.rt_priority,
-                                                                  "cpus": list(opts.rt_cpus)},
+                                                                  "cpus": list(opts.rt_cpus), "spin_us": opts.spin_us},
                                    auth_file=opts.auth_file, run_id=run_id, stale_after_ms=opts.stale_after_ms,
                                    fallback_after_ms=opts.fallback_after_ms, record_every=opts.record_every)
     (run_dir / CONFIG_NAME).write_text(servo_cfg.to_json() + "\n")

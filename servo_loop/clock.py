@@ -45,8 +45,8 @@ class VirtualClock:
 # 4-5x slower (read 64 us instead of 14, the whole tick 110 us instead of 29), as if the idle
 # vCPU came back with cold caches. Spinning the whole period (yielding to other threads) keeps
 # the tick at ~30-50 us, at the price of one busy core. Machines without this effect can
-# sleep most of the period: ``--spin-us 150``.
-DEFAULT_SPIN_US = 1e9
+# sleep most of the period: ``--spin-us 150`` (and under ``--rt`` it sleeps: see ``servo_loop.rt``).
+DEFAULT_SPIN_US = 1e9  # = servo_loop.rt.FULL_PERIOD_SPIN_US
 
 
 class RealClock:

@@ -34,7 +34,7 @@ from spm_model import ParameterError
 
 from . import record as R
 from .controllers import Controller
-from .rt import RtSettings, apply_rt, release_rt
+from .rt import RtSettings, apply_rt, effective_spin_us, release_rt
 
 CONFIG_NAME = "servo_config.json"
 
@@ -265,7 +265,7 @@ def run(cfg: ServoProcessConfig, run_dir: Path) -> int:
     run_dir.mkdir(parents=True, exist_ok=True)
     hist = LoopHistograms()
     state = ServoState.empty()
-    clock = RealClock()
+    clock = RealClock(spin_us=effective_spin_us(rt))
     warm_loop = ServoLoop(setup.loop_cfg, setup.drive(), NullLink(), clock, Controller(setup.controller_cfg),
                           setup.legs, R.MemoryRecord(1), StartupDynamics(setup.model), probe=probe, state_msg=state,
                           compensator=setup.compensator(), supervisor=setup.supervisor())
@@ -337,6 +337,7 @@ def run(cfg: ServoProcessConfig, run_dir: Path) -> int:
             _announce("done", run_id=run_id, reason=stop["reason"], ran=False)
             return 0 if stop["requested"] else 3
         rt_applied = apply_rt(rt)
+        rt_applied["spin_us"] = effective_spin_us(rt)
         try:
             loop.stop_requested = stop["requested"]
             loop.run()

@@ -4,6 +4,15 @@ SCHED_FIFO at a priority, CPU affinity, ``mlockall`` (no page faults once runnin
 frozen, disabled garbage collector (no collection pauses inside the loop). Each setting
 reports whether it took effect; a VM or a container may refuse some (this does not stop the
 run, the summary says what was applied).
+
+The wait before each deadline (``spin_us``) belongs here too, because the right value depends
+on the scheduling class. Without ``--rt`` the loop spins the whole period, yielding
+(``servo_loop.clock``: on this VM any sleep makes the next tick 4-5x slower). Under
+SCHED_FIFO a whole-period spin is wrong twice over: ``sched_yield`` yields only to real-time
+threads of the same priority, so zenoh's ordinary threads on that CPU starve, and once the
+real-time tasks of a CPU have used ``/proc/sys/kernel/sched_rt_runtime_us`` (950 ms) of a
+second the kernel throttles them for the rest of it, a 50 ms stall every second. With
+``--rt`` the loop therefore sleeps until ``RT_SPIN_US`` before each deadline.
 """
 
 from __future__ import annotations
@@ -17,6 +26,8 @@ from dataclasses import dataclass
 from spm_model import ParameterError
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
+RT_SPIN_US = 300.0  # spin before each deadline under SCHED_FIFO (the rest of the period sleeps)
+FULL_PERIOD_SPIN_US = 1e9  # no sleep at all: spin (and yield) the whole period
 
 
 @dataclass(frozen=True)
@@ -26,14 +37,26 @@ class RtSettings:
     cpus: tuple = ()  # CPU affinity; empty: leave as is
     lock_memory: bool = True
     freeze_gc: bool = True
+    spin_us: float | None = None  # spin before each deadline (us); None: whole period, RT_SPIN_US with --rt
 
     def __post_init__(self):
+        v = self.spin_us
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1e9):
+            raise ParameterError("--spin-us", v, "must be a number of microseconds in [0, 1e9] "
+                                                 "(1000 or more: spin the whole 1 ms period)")
         if not (isinstance(self.priority, int) and 1 <= self.priority <= 99):
             raise ParameterError("--rt-priority", self.priority, "must be an integer 1..99")
         n = os.cpu_count() or 1
         for c in self.cpus:
             if not (isinstance(c, int) and 0 <= c < n):
                 raise ParameterError("--rt-cpus", self.cpus, f"must be CPU numbers in 0..{n - 1}")
+
+
+def effective_spin_us(s: RtSettings) -> float:
+    """The spin before each deadline (us) that the servo's clock uses under these settings."""
+    if s.spin_us is not None:
+        return float(s.spin_us)
+    return RT_SPIN_US if s.enabled else FULL_PERIOD_SPIN_US
 
 
 def apply_rt(s: RtSettings) -> dict:
