@@ -345,6 +345,7 @@ def summarize_run(run_dir: Path, setup: RunSetup, opts: LaunchOptions, rc_servo,
         "dynamics_compute_us": {k: v for k, v in (server.get("compute_us") or {}).items()},
         "dynamics_cycle_us": server.get("cycle_us"),
         "stalls": servo.get("stalls"),
+        "reentries": servo.get("reentries"),  # smooth re-entries after stalls (servo_loop.controllers)
         "boundary_exits": metrics.boundary_exits_vs_stalls(cols, setup.controller_cfg.smc.s0_mps),
         "snapshots": {"published": server.get("published"), "used": int(new.sum()),
                       "arrived": (servo.get("link") or {}).get("arrived"),

@@ -115,6 +115,7 @@ def simulate(opts: RunOptions, setup: SimulationSetup | None = None, warm: bool 
         "wall_s": wall,
         "realtime_factor": setup.duration_s / wall if wall > 0 else None,
         "deadline_misses": stats.deadline_misses,
+        "reentries": loop.ctl.reentries,
         "snapshots_used": stats.snapshots_used,
         "link": dict(getattr(loop.link, "counts", {})),
         "over_travel_events": loop.drive.over_travel_events,

@@ -13,6 +13,15 @@ The paper's section 2, in the notation of ``../shared/PAPER_NOTES.md``:
 * the baseline the paper's introduction names: independent-joint PID with gravity
   feed-forward, ``u = G - K_p e - K_i int e dt - K_d edot`` (integral clamped against wind-up).
 
+Beyond the paper, re-entry after a stall: when a tick comes more than ``reentry_after_ms``
+after the previous one (the machine stalled, the drive held its force, the platform drifted),
+the reaching-phase alleviation is re-armed at that tick, ``g(t) = (edot + lambda e) at t_r
+exp(-phi (t - t_r))``, so ``s(t_r) = 0`` again and the error is brought back along the same
+smooth path the paper uses for the initial error, with the leg rate continuous, instead of a
+reaching phase from far outside the boundary layer. The estimator's integral is kept. Measured
+in simulation (90 ms stall at t = 6.1 s of the paper's run): without it the catch-up reaches
+0.53 m/s and overshoots into the soft limit; see ``tests/test_faults.py``. ``inf`` turns it off.
+
 ``M``, ``V``, ``G`` come from the latest dynamics snapshot, however old. The integrals use the
 measured elapsed time ``dt_s`` of each tick. Everything is one numba kernel over preallocated
 gains and state arrays.
@@ -32,11 +41,11 @@ CONVENTIONAL, ENHANCED, PID = 0, 1, 2
 KINDS = {"conventional": CONVENTIONAL, "enhanced": ENHANCED, "pid": PID}
 
 # rows of the gains matrix (9, 6)
-G_LAMBDA, G_S0, G_K, G_KP, G_H, G_PHI, G_PID_P, G_PID_I, G_PID_D = range(9)
-N_GAINS = 9
-# state vector layout
-S_INIT, S_SIGMA, S_G0, S_EINT = 0, 1, 7, 13
-STATE_SIZE = 19
+G_LAMBDA, G_S0, G_K, G_KP, G_H, G_PHI, G_PID_P, G_PID_I, G_PID_D, G_REENTRY = range(10)
+N_GAINS = 10
+# state vector layout: init flag, sigma (6), g0 (6), PID integral (6), t0 of g (s), re-entries
+S_INIT, S_SIGMA, S_G0, S_EINT, S_T0, S_REENTRIES = 0, 1, 7, 13, 19, 20
+STATE_SIZE = 21
 
 
 @dataclass(frozen=True)
@@ -49,12 +58,20 @@ class SmcGains:
     omega_n_rad_s: float = 3.0 * math.pi  # perturbation estimator bandwidth, k_p = omega_n
     h_rad_s: float = 14.0 * math.pi  # integral weight of the estimator, h = lambda
     phi_rad_s: float = 14.0 * math.pi  # decay of the reaching-phase alleviation, phi = lambda
+    # re-arm the alleviation after a stall longer than this (beyond the paper). Not shorter: in
+    # simulation with 30 stalls of 8-40 ms, re-arming at 10 ms raised the RMS errors 10-25% (the
+    # smooth return is slower than the reaching law's); from ~60 ms on the reaching law's catch-up
+    # breaks the supervisor's limits (leg speed, soft limits), the smooth return does not.
+    reentry_after_ms: float = 50.0
 
     def __post_init__(self):
         for f in ("lambda_rad_s", "s0_mps", "omega_n_rad_s", "h_rad_s", "phi_rad_s"):
             v = getattr(self, f)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ParameterError(f"smc.{f}", v, "must be a finite number > 0")
+        r = self.reentry_after_ms
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or math.isnan(r) or r <= 1.0:
+            raise ParameterError("smc.reentry_after_ms", r, "must be a number of ms > 1 (one period), or inf")
         if not (math.isfinite(self.k_n) and self.k_n >= 0):
             raise ParameterError("smc.k_n", self.k_n, "must be a finite number >= 0")
 
@@ -91,6 +108,7 @@ class ControllerConfig:
         g[G_LAMBDA], g[G_S0], g[G_K] = s.lambda_rad_s, s.s0_mps, s.k_n
         g[G_KP], g[G_H], g[G_PHI] = s.omega_n_rad_s, s.h_rad_s, s.phi_rad_s
         g[G_PID_P], g[G_PID_I], g[G_PID_D] = p.kp_npm, p.ki_npms, p.kd_nspm
+        g[G_REENTRY] = s.reentry_after_ms * 1e-3  # s
         return g
 
 
@@ -124,15 +142,22 @@ def controller_update(kind, gains, state, t_s, dt_s, l, ld, l_d, ld_d, ldd_d, M,
     phi_hat : (6,) out, perturbation estimate (m/s^2; zero unless enhanced).
     """
     first = state[S_INIT] == 0.0
+    reentry = (not first) and kind != PID and dt_s > gains[G_REENTRY, 0]
+    if first or reentry:
+        state[S_T0] = t_s
+    if reentry:
+        state[S_REENTRIES] += 1.0
+    t_g = t_s - state[S_T0]  # time since the alleviation was (re-)armed
     for j in range(6):
         lam = gains[G_LAMBDA, j]
         e = l[j] - l_d[j]
         ed = ld[j] - ld_d[j]
-        if first:
+        if first or reentry:
             state[S_G0 + j] = ed + lam * e
+        if first:
             state[S_SIGMA + j] = 0.0
             state[S_EINT + j] = 0.0
-        gj = state[S_G0 + j] * math.exp(-gains[G_PHI, j] * t_s)
+        gj = state[S_G0 + j] * math.exp(-gains[G_PHI, j] * t_g)
         sj = ed + lam * e - gj
         s[j] = sj
         if not first:
@@ -161,7 +186,7 @@ def controller_update(kind, gains, state, t_s, dt_s, l, ld, l_d, ld_d, ldd_d, M,
         for k in range(6):
             lam = gains[G_LAMBDA, k]
             edk = ld[k] - ld_d[k]
-            gk = state[S_G0 + k] * math.exp(-gains[G_PHI, k] * t_s)
+            gk = state[S_G0 + k] * math.exp(-gains[G_PHI, k] * t_g)
             a = ldd_d[k] - lam * edk - gains[G_PHI, k] * gk - phi_hat[k]
             acc_j += M[j, k] * a
         u[j] = acc_j - gains[G_K, j] * sat(s[j] / gains[G_S0, j]) + V[j] + G[j]
@@ -190,6 +215,11 @@ class Controller:
 
     def reset(self) -> None:
         self.state[:] = 0.0
+
+    @property
+    def reentries(self) -> int:
+        """How many times the reaching-phase alleviation was re-armed after a stall."""
+        return int(self.state[S_REENTRIES])
 
     def update(self, t_s, dt_s, l, ld, l_d, ld_d, ldd_d, M, V, G) -> np.ndarray:
         controller_update(self.kind, self.gains, self.state, t_s, dt_s, l, ld, l_d, ld_d, ldd_d, M, V, G,

@@ -165,6 +165,7 @@ def summarize_servo(loop, link, hist, rt_applied: dict, reason: str, run_dir: Pa
         "exit_reason": reason,
         "ticks": st.ticks,
         "deadline_misses": st.deadline_misses,
+        "reentries": loop.ctl.reentries,
         "overruns": st.overruns,
         "stalls": {"count": st.stalls, "longest_ms": st.longest_stall_ms},
         "limited_ticks": st.limited_ticks,

@@ -11,18 +11,21 @@ import numpy as np
 class SmcReference:
     """Eq. (4)-(7) and (9), (19) with per-leg gains as arrays; ``enhanced`` selects (9)+(19)."""
 
-    def __init__(self, lam, s0, k, kp, h, phi, enhanced: bool):
+    def __init__(self, lam, s0, k, kp, h, phi, enhanced: bool, reentry_after_s: float = np.inf):
         self.lam, self.s0, self.k, self.kp, self.h, self.phi = map(np.asarray, (lam, s0, k, kp, h, phi))
         self.enhanced = enhanced
+        self.reentry_after_s = reentry_after_s
         self.g0 = None
+        self.t0 = 0.0
         self.sigma = np.zeros(6)
 
     def update(self, t, dt, l, ld, l_d, ld_d, ldd_d, M, V, G):
         e, ed = l - l_d, ld - ld_d
         first = self.g0 is None
-        if first:
-            self.g0 = ed + self.lam * e  # g(0) makes s(0) = 0
-        g = self.g0 * np.exp(-self.phi * t)
+        if first or dt > self.reentry_after_s:  # a stall: re-arm the alleviation at this tick
+            self.g0 = ed + self.lam * e  # g(t0) makes s(t0) = 0
+            self.t0 = t
+        g = self.g0 * np.exp(-self.phi * (t - self.t0))
         gdot = -self.phi * g
         s = ed + self.lam * e - g
         if not first:

@@ -24,10 +24,13 @@ def test_smc_kernel_matches_the_paper_equations(kind, seed):
     rng = np.random.default_rng(seed)
     c = Controller(ControllerConfig(kind=kind))
     g = SmcGains()
-    ref = SmcReference(g.lambda_rad_s, g.s0_mps, g.k_n, g.omega_n_rad_s, g.h_rad_s, g.phi_rad_s, kind == "enhanced")
+    ref = SmcReference(g.lambda_rad_s, g.s0_mps, g.k_n, g.omega_n_rad_s, g.h_rad_s, g.phi_rad_s, kind == "enhanced",
+                       reentry_after_s=g.reentry_after_ms * 1e-3)
     t = 0.0
     for i in range(30):
         dt = 0.0 if i == 0 else 1e-3 * (1 + 0.3 * rng.uniform())
+        if i in (12, 20):
+            dt = rng.uniform(0.005, 0.2)  # a stall: shorter or longer than reentry_after_ms
         t += dt
         args = [rng.normal(0.85, 0.01, 6), rng.normal(0, 0.1, 6), rng.normal(0.85, 0.01, 6), rng.normal(0, 0.1, 6),
                 rng.normal(0, 3, 6), _spd(rng), rng.normal(0, 5, 6), rng.normal(150, 10, 6)]
@@ -48,6 +51,40 @@ def test_reaching_phase_alleviation_starts_on_the_surface():
     # and g decays with phi: after 5/phi the alleviation term has (nearly) gone
     g0 = c.state[7]
     assert g0 == pytest.approx(-0.05 + 14 * math.pi * -0.003)
+
+
+def test_a_stall_re_arms_the_alleviation_and_keeps_the_estimate():
+    c = Controller(ControllerConfig(kind="enhanced"))
+    l0 = np.full(6, 0.85)
+    M, V, G = np.eye(6) * 20, np.zeros(6), np.full(6, 140.0)
+    z = np.zeros(6)
+    t = 0.0
+    for i in range(50):
+        t = i * 1e-3
+        c.update(t, 0.0 if i == 0 else 1e-3, l0 + 0.0005 * np.sin(i / 7), z, l0, z, z, M, V, G)
+    sigma = c.state[1:7].copy()
+    assert np.abs(c.s).max() > 1e-3 and c.reentries == 0
+    # 40 ms late: an ordinary stall, s is not touched
+    c.update(t + 40e-3, 40e-3, l0 + 0.004, z, l0, z, z, M, V, G)
+    assert c.reentries == 0 and np.abs(c.s).max() > 0.1
+    # 60 ms late, 12 mm off and drifting: back on the surface at once, estimator integral kept
+    t += 40e-3 + 60e-3
+    sigma = c.state[1:7].copy()
+    c.update(t, 60e-3, l0 + 0.012, np.full(6, 0.05), l0, z, z, M, V, G)
+    assert c.reentries == 1
+    assert np.allclose(c.s, 0.0, atol=1e-15)
+    assert np.allclose(c.state[1:7], sigma)  # s = 0 added nothing; nothing reset
+    # off: inf never re-arms
+    off = Controller(ControllerConfig(kind="enhanced", smc=SmcGains(reentry_after_ms=math.inf)))
+    off.update(0.0, 0.0, l0, z, l0, z, z, M, V, G)
+    off.update(0.06, 0.06, l0 + 0.012, np.full(6, 0.05), l0, z, z, M, V, G)
+    assert off.reentries == 0 and np.abs(off.s).max() > 0.5
+
+
+@pytest.mark.parametrize("bad", [0.5, 1.0, -3, math.nan, "10"])
+def test_bad_reentry_is_refused(bad):
+    with pytest.raises(ParameterError, match="reentry_after_ms"):
+        SmcGains(reentry_after_ms=bad)
 
 
 def test_sat_is_the_boundary_layer_saturation():

@@ -107,6 +107,25 @@ def test_a_50_ms_servo_stall_is_survived_counted_and_recovered_from():
     assert c["t_s"][-1] == pytest.approx(2.0)
 
 
+def test_after_a_90_ms_stall_the_smooth_reentry_keeps_the_platform_within_its_limits():
+    # at t = 6.1 s of the paper's run a 90 ms stall leaves the legs ~14 mm off. The reaching law
+    # alone catches up at 0.5 m/s and overshoots into a soft limit; re-armed, the alleviation
+    # brings the legs back with their rate continuous and the run goes on.
+    from servo_loop.controllers import ControllerConfig, SmcGains
+
+    out = {}
+    for reentry in (50.0, np.inf):
+        clk = VirtualClock()
+        clk.add_stall(6_100_000_000, 90_000_000)
+        setup = SimulationSetup(RunOptions(duration_s=7.0))
+        setup.controller_cfg = ControllerConfig(kind="enhanced", smc=SmcGains(reentry_after_ms=reentry))
+        loop, stats, c, legs, hard = _run(clock=clk, setup=setup)
+        out[reentry] = (loop.supervisor.describe()["reason"], loop.ctl.reentries, np.abs(c["ld_meas1"]).max())
+        assert legs.min() > hard[0] and legs.max() < hard[1]
+    assert out[50.0][0] == "ok" and out[50.0][1] == 1
+    assert out[np.inf][0] != "ok" and out[np.inf][1] == 0
+
+
 def test_a_stall_longer_than_the_watchdog_trips_the_drive_and_it_stops_itself():
     clk = VirtualClock()
     clk.add_stall(1_000_000_000, 600_000_000)
