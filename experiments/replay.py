@@ -5,8 +5,10 @@ A ``spm launch`` run records, per tick, whether a new snapshot was taken and how
 snapshot's compute and transport times. The replay runs the same servo in virtual time and,
 at every tick where the real servo took a new snapshot, delivers one computed from the
 simulated state of the tick the real one came from (same age); it also re-plays the real
-loop's late wake-ups (the stalls and their skipped deadlines) on the virtual clock, so that a
-stall held the force in the replay exactly as long as it did on the real system.
+loop's late wake-ups (the stalls and their skipped deadlines) on the virtual clock, and the
+ticks whose drive write came late after their read (a stall inside the tick), so that a stall
+held the force in the replay exactly as long as it did on the real system, and the command
+written after it was computed from the same (old) reading.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from servo_loop.clock import VirtualClock
 from servo_loop.record import load_record
 from spm_model import ParameterError
 
-REPLAY_LATE_US = 200.0  # wake-ups later than this are re-played on the virtual clock
+REPLAY_LATE_US = 200.0  # wake-ups (and writes) later than this are re-played on the virtual clock
 
 
 class TraceSchedule:
@@ -27,6 +29,7 @@ class TraceSchedule:
         self.max_lag = max_lag
         self.period_ns = period_ns
         self.name = name
+        self.write_delays: dict[int, int] = {}  # tick index -> ns from wake-up to drive write (> REPLAY_LATE_US)
 
     @classmethod
     def load(cls, run_dir, period_s: float = 1e-3) -> "TraceSchedule":
@@ -43,13 +46,18 @@ class TraceSchedule:
         source = {int(k): int(k - g) for k, g, n in zip(tick, lag, new) if n}
         prev = np.r_[-1, tick[:-1]]
         stalls = [(int(p + 1), int(L * 1e3)) for p, L in zip(prev, c["wake_late_us"]) if L > REPLAY_LATE_US]
-        return cls(source, stalls, int(lag[new].max()) if new.any() else 0, int(round(period_s * 1e9)), str(run_dir))
+        # the time from each wake-up to the drive write (read + poll + update), where it was long
+        to_write = c["read_us"] + c["poll_us"] + c["update_us"]
+        writes = {int(k): int(w * 1e3) for k, w in zip(tick, to_write) if w > REPLAY_LATE_US}
+        out = cls(source, stalls, int(lag[new].max()) if new.any() else 0, int(round(period_s * 1e9)), str(run_dir))
+        out.write_delays = writes
+        return out
 
     def clock(self) -> VirtualClock:
         """A virtual clock that wakes late where the real loop did (the loop's t0 is one period after 0)."""
         clk = VirtualClock()
-        for d_idx, late in self.stalls:
-            clk.add_stall((d_idx + 1) * self.period_ns, late)
+        clk.add_stalls(((d_idx + 1) * self.period_ns, late) for d_idx, late in self.stalls)
+        clk.write_delays = dict(self.write_delays)
         return clk
 
     def source_for_tick(self, k: int) -> int | None:

@@ -20,19 +20,33 @@ class VirtualClock:
     def __init__(self, start_ns: int = 0):
         self._t = int(start_ns)
         self._stalls: list[tuple[int, int]] = []  # (at_ns, duration_ns), sorted
+        self.write_delays: dict[int, int] = {}  # deadline index -> ns from the wake to the drive write
+
+    def write_delay_ns(self, k: int) -> int:
+        """How long after its wake-up tick ``k`` writes the drive (0 unless replayed from a real run).
+
+        A real tick writes after its read and its compute, and the machine can stall in between
+        (the tick overruns); ``experiments.replay`` sets these so the held command lasts as long
+        as it did. The clock itself does not advance: the next wake-up is replayed as recorded.
+        """
+        return self.write_delays.get(k, 0)
 
     def now_ns(self) -> int:
         return self._t
 
     def add_stall(self, at_ns: int, duration_ns: int) -> None:
         """From ``at_ns`` on, the next wake-up comes ``duration_ns`` late."""
-        self._stalls.append((int(at_ns), int(duration_ns)))
-        self._stalls.sort()
+        self.add_stalls([(at_ns, duration_ns)])
+
+    def add_stalls(self, stalls) -> None:
+        """Many ``(at_ns, duration_ns)`` at once (a replayed trace: one per tick)."""
+        self._stalls.extend((int(a), int(d)) for a, d in stalls)
+        self._stalls.sort(reverse=True)  # the next one at the end: popped in O(1)
 
     def sleep_until(self, deadline_ns: int) -> int:
         t = max(self._t, int(deadline_ns))
-        while self._stalls and self._stalls[0][0] <= t:
-            _, d = self._stalls.pop(0)
+        while self._stalls and self._stalls[-1][0] <= t:
+            _, d = self._stalls.pop()
             t += d
         self._t = t
         return t

@@ -317,7 +317,11 @@ class ServoLoop:
         if self.supervisor is not None:
             u = self.supervisor.check(self, k, wake, u)
         c3 = pc()
-        now = wake if not self.clock.realtime else self.clock.now_ns()
+        if self.clock.realtime:
+            now = self.clock.now_ns()
+        else:
+            d = self.clock.write_delay_ns(k)
+            now = wake + d if d else wake
         st_write = drive.write(u, now)
         self.last_write_status = st_write
         if st_write & _LIMITED:

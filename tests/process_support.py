@@ -104,22 +104,22 @@ def send_control(endpoints, namespace: str, run_id: int, command: str, reason: s
 MAX_STALL_MS = 100.0  # a longer stall can make the supervisor stop the run (the platform drifted)
 
 
-def stall_spoiled(servo_json: dict) -> bool:
-    """A real-time run this shared VM spoiled: a stall beyond ``MAX_STALL_MS``, or a stop it caused."""
+def stall_spoiled(servo_json: dict, max_stall_ms: float = MAX_STALL_MS) -> bool:
+    """A real-time run this shared VM spoiled: a stall beyond ``max_stall_ms``, or a stop it caused."""
     st = servo_json.get("stalls") or {}
     sup = (servo_json.get("supervisor") or {}).get("reason", "ok")
-    return (st.get("longest_ms") or 0.0) > MAX_STALL_MS or sup in ("consecutive deadline misses", "drive fault",
+    return (st.get("longest_ms") or 0.0) > max_stall_ms or sup in ("consecutive deadline misses", "drive fault",
                                                                     "tracking error")
 
 
-def retry_spoiled(run_once, attempts: int = 3):
+def retry_spoiled(run_once, attempts: int = 3, max_stall_ms: float = MAX_STALL_MS):
     """Run ``run_once() -> (result, servo_json)`` until a run is not stall-spoiled; fail saying why otherwise."""
     import pytest
 
     seen = []
     for _ in range(attempts):
         result, sj = run_once()
-        if not stall_spoiled(sj):
+        if not stall_spoiled(sj, max_stall_ms):
             return result
         seen.append(((sj.get("stalls") or {}).get("longest_ms"), (sj.get("supervisor") or {}).get("reason")))
     pytest.fail(f"{attempts} real-time runs in a row were spoiled by this machine's stalls "

@@ -4,15 +4,29 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from process_support import retry_spoiled
+from servo_loop.record import load_record
+
+
+STALL_MS = 5.0  # the "a run without stalls longer than 5 ms"
+AFTER_S = 0.1  # how long a stall's aftermath lasts (the loop's time constants are ~23 ms)
+AXES = ("x", "y", "z", "alpha", "beta", "gamma")
 
 
 @pytest.fixture(scope="module")
 def real_and_replay(tmp_path_factory):
-    # the claim is for runs without long stalls; this VM stalls 50-150 ms a few times a
-    # minute, so a run that met one is repeated (the replay itself re-plays shorter stalls too)
+    # The claim is for runs without stalls longer than 5 ms. This VM gives none: a 3 s run
+    # meets 3-20 stalls of 5-100 ms. The replay re-plays them (late wake-ups and late writes), but
+    # a stall amplifies differences the replay cannot reproduce (encoder quantization makes each
+    # command differ by a few N; held over a 60 ms stall that is ~0.5 mm of drift), so the small
+    # angular errors (0.015 deg RMS) of the 100 ms after a stall differ by up to +-50% (measured
+    # over 20 runs), while x, y, z stayed within 6% (19% once, after a 101 ms stall). The claim is
+    # therefore checked on the part of the run that is without stalls: every tick except the
+    # 100 ms after each stall over 5 ms (the six ratios: 0.95-1.11 in 6 runs), and x, y, z on
+    # the whole run.
     def once():
         run = tmp_path_factory.mktemp("replay") / "run"
         p = subprocess.run([sys.executable, "-m", "spm_cli.main", "launch", "--duration", "3", "--json", "--no-plots",
@@ -20,21 +34,37 @@ def real_and_replay(tmp_path_factory):
         assert p.returncode == 0, p.stderr
         return (run, json.loads(p.stdout)), json.loads((run / "servo.json").read_text())
 
-    run, real = retry_spoiled(once)
+    run, real = retry_spoiled(once, attempts=5)
+    out = tmp_path_factory.mktemp("replayed")
     q = subprocess.run([sys.executable, "-m", "spm_cli.main", "simulate", "--duration", "3", "--staleness",
-                        f"trace:{run}", "--json"], capture_output=True, text=True, timeout=300)
+                        f"trace:{run}", "--json", "--out", str(out)], capture_output=True, text=True, timeout=300)
     assert q.returncode == 0, q.stderr
-    return real, json.loads(q.stdout)
+    return real, json.loads(q.stdout), load_record(run), load_record(out)
+
+
+def _rms_without_stalls(c, stall_t_s):
+    t = c["t_s"]
+    keep = np.ones(t.size, bool)
+    for ts in stall_t_s:
+        keep &= ~((t >= ts - 0.002) & (t < ts + AFTER_S))
+    return {a: float(np.sqrt(np.mean((c[f"pose_true_{a}"][keep] - c[f"pose_des_{a}"][keep]) ** 2))) for a in AXES}, \
+        keep.mean()
 
 
 def test_replay_reproduces_the_real_runs_tracking_within_20_percent(real_and_replay):
-    real, replay = real_and_replay
-    # the deterministic replay of the real timing (snapshot ages and the loop's stalls) gives the real errors
-    for k in ("x_mm", "y_mm", "z_mm", "alpha_deg", "beta_deg", "gamma_deg"):
+    real, replay, c_real, c_replay = real_and_replay
+    stalls = c_real["t_s"][c_real["wake_late_us"] > STALL_MS * 1e3]
+    a, frac = _rms_without_stalls(c_real, stalls)
+    b, _ = _rms_without_stalls(c_replay, stalls)
+    assert frac > 0.2  # enough of the run is without stalls to compare
+    for ax in AXES:
+        assert b[ax] == pytest.approx(a[ax], rel=0.2), ax
+    # and over the whole run, stalls included, the translations
+    for k in ("x_mm", "y_mm", "z_mm"):
         assert replay["rms_error"][k] == pytest.approx(real["rms_error"][k], rel=0.2), k
 
 
 def test_replay_reproduces_the_timing(real_and_replay):
-    real, replay = real_and_replay
+    real, replay, *_ = real_and_replay
     assert replay["deadline_misses"] == real["loop"]["deadline_misses"]
     assert replay["staleness_ms"]["p50"] == pytest.approx(real["staleness_ms"]["p50"], abs=1.0)
