@@ -1,6 +1,6 @@
 """``spm soak --minutes N``: the two-process system run continuously, watched for leaks and drift.
 
-The looping ``aggressive`` trajectory (periodic, so it can run for hours) on the real
+The looping ``aggressive`` trajectory at 0.6 Hz (periodic, so it can run for hours) on the real
 processes, with the per-tick record kept one tick in ten. During the run the launcher samples
 each process's resident memory (``VmRSS``) every ``sample_s``; afterwards the record gives the
 deadline misses per minute (and their trend), and the counters of both processes account for
@@ -30,7 +30,7 @@ def rss_mb(pid: int) -> float | None:
     return None
 
 
-def soak(minutes: float, out_dir: Path | None = None, controller: str = "enhanced", trajectory: str = "aggressive",
+def soak(minutes: float, out_dir: Path | None = None, controller: str = "enhanced", trajectory: str = "aggressive:0.6",
          sample_s: float = 10.0, disturbance: str = "none", log=lambda s: None) -> dict:
     """Run the soak and return its report (see the module docstring; ``completed`` is False when
     the servo stopped before ``minutes``, e.g. on a supervisor breach, whose reason is reported)."""

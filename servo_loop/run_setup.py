@@ -21,7 +21,7 @@ from spm_model import ParameterError, PlatformModel, default_params
 
 from .controllers import KINDS, ControllerConfig
 from .loop import LoopConfig
-from .trajectory import sample_legs, trajectory_from_option
+from .trajectory import is_analytic, sample_legs, trajectory_from_option
 
 DEFAULT_DRIVE = "hil.factory:make_drive"
 
@@ -121,7 +121,7 @@ class RunSetup:
         traj = csv_option("--trajectory", cfg.trajectory, trajectory_from_option, cfg.trajectory, cfg.duration_s)
         self.trajectory = traj
         # a CSV trajectory sets its own length; the analytic ones run for --duration
-        self.duration_s = cfg.duration_s if cfg.trajectory in ("paper", "aggressive") else \
+        self.duration_s = cfg.duration_s if is_analytic(cfg.trajectory) else \
             min(cfg.duration_s, traj.duration_s)
         self.loop_cfg = LoopConfig(period_s=period_s, duration_s=self.duration_s)
         from .supervisor import SupervisorLimits

@@ -254,12 +254,29 @@ class CallableTrajectory(PoseTrajectory):
 
 
 def trajectory_from_option(value: str, duration_s: float | None = None) -> PoseTrajectory:
-    """``--trajectory paper|aggressive|FILE.csv``."""
+    """``--trajectory paper|aggressive|aggressive:F|FILE.csv`` (F: the aggressive one's frequency, Hz)."""
+    d = 10.0 if duration_s is None else duration_s
     if value == "paper":
-        return PaperTrajectory(10.0 if duration_s is None else duration_s)
+        return PaperTrajectory(d)
     if value == "aggressive":
-        return aggressive_trajectory(10.0 if duration_s is None else duration_s)
+        return aggressive_trajectory(d)
+    if value.startswith("aggressive:"):
+        allowed = "aggressive:F needs a frequency F in (0, 1.2] Hz (1.2 is the default; faster exceeds the drive)"
+        try:
+            f = float(value.split(":", 1)[1])
+        except ValueError:
+            raise ParameterError("--trajectory", value, allowed) from None
+        if not (math.isfinite(f) and 0 < f <= 1.2):
+            raise ParameterError("--trajectory", value, allowed)
+        t = AggressiveTrajectory(d, frequency_hz=f)
+        t.name = value
+        return t
     return CsvTrajectory(value)
+
+
+def is_analytic(value: str) -> bool:
+    """Whether ``--trajectory value`` is defined for any ``--duration`` (not a CSV with its own length)."""
+    return value in ("paper", "aggressive") or value.startswith("aggressive:")
 
 
 @dataclass(frozen=True)

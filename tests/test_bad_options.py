@@ -129,7 +129,8 @@ class V:
     files: tuple = ()  # ((relpath, text), ...)
 
 
-TRAJ = ["{FIX}/missing.csv", "{FIX}/bad_header.csv", "{FIX}/stroke.csv", "{FIX}/binary.csv", "{FIX}/empty_dir"]
+TRAJ = ["{FIX}/missing.csv", "{FIX}/bad_header.csv", "{FIX}/stroke.csv", "{FIX}/binary.csv", "{FIX}/empty_dir",
+        "aggressive:0", "aggressive:abc", "aggressive:2"]
 TRAJ_SHORT = ["{FIX}/missing.csv", "{FIX}/stroke.csv"]
 DIST = ["bogus", "{FIX}/dist_nan.csv", "{FIX}/binary.csv"]
 DIST_SHORT = ["bogus", "{FIX}/dist_nan.csv"]
@@ -186,7 +187,7 @@ BAD_VALUES: dict[tuple[str, str], list] = {
     ("monitor", "--namespace"): NAMESPACE[2:3] + [""],
     ("monitor", "--auth-file"): AUTH[:2],
     # paper: defined for 10 s, not for --minutes 10
-    ("soak", "--trajectory"): ["{FIX}/bad_row.csv", "{FIX}/binary.csv", "paper"],
+    ("soak", "--trajectory"): ["{FIX}/bad_row.csv", "{FIX}/binary.csv", "paper", "aggressive:nan"],
     ("soak", "--out"): OUT_DIR,
     ("soak", "--disturbance"): DIST_SHORT,
     ("sweep", "--out"): OUT_DIR,

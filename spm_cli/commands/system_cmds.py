@@ -206,10 +206,11 @@ class Soak:
         p.add_argument("--minutes", type=_number("--minutes", 0, 1440, "min", lo_open=True), default=10.0,
                        help="how long (default 10)")
         p.add_argument("--controller", default="enhanced", choices=["conventional", "enhanced", "pid"])
-        p.add_argument("--trajectory", default="aggressive", help="a periodic trajectory (default aggressive)")
+        p.add_argument("--trajectory", default="aggressive:0.6",
+                       help="a periodic trajectory (default aggressive:0.6, the aggressive one at 0.6 Hz; see "
+                            "docs/experiments.md for why not 1.2)")
         p.add_argument("--disturbance", default="none", metavar="forces|base-motion|none|FILE.csv",
-                       help="default none: the looping aggressive trajectory with (22.a) at its worst phase needs "
-                            "~810 N by inverse dynamics, beyond the 720 N peak (docs/experiments.md)")
+                       help="default none (margin for the catch-up after this VM's stalls; docs/experiments.md)")
         p.add_argument("--sample", type=_number("--sample", 1, 600, "s"), default=10.0,
                        help="resident-memory sampling period (s)")
         p.add_argument("--out", default=None, metavar="DIR", help="run directory")
