@@ -59,6 +59,7 @@ class LaunchOptions(RunConfig):
     fallback_after_ms: float = 250.0
     plots: bool = True
     record_every: int = 1  # keep one tick in N of the per-tick record (long soak runs)
+    rearm: bool = False  # re-arm after a supervisor stop (servo_loop.rearm; soak runs only)
 
     def __post_init__(self):
         super().__post_init__()
@@ -177,7 +178,8 @@ def launch(opts: LaunchOptions, log=lambda s: print(s, file=sys.stderr), watch=N
     servo_cfg = ServoProcessConfig(run=run_cfg, namespace=ns, rt={"enabled": opts.rt, "priority": opts.rt_priority,
                                                                   "cpus": list(opts.rt_cpus), "spin_us": opts.spin_us},
                                    auth_file=opts.auth_file, run_id=run_id, stale_after_ms=opts.stale_after_ms,
-                                   fallback_after_ms=opts.fallback_after_ms, record_every=opts.record_every)
+                                   fallback_after_ms=opts.fallback_after_ms, record_every=opts.record_every,
+                                   rearm={} if opts.rearm else None)
     (run_dir / CONFIG_NAME).write_text(servo_cfg.to_json() + "\n")
     launch_info = {"options": {k: (v if not isinstance(v, float) or math.isfinite(v) else None)
                                for k, v in dataclasses.asdict(opts).items()},
@@ -353,6 +355,7 @@ def summarize_run(run_dir: Path, setup: RunSetup, opts: LaunchOptions, rc_servo,
                       "rejected": {k: v for k, v in (servo.get("link") or {}).items() if v and k in REJECT_KEYS}},
         "fallbacks": servo.get("fallbacks"),
         "supervisor": servo.get("supervisor"),
+        "rearms": servo.get("rearms"),
         "rt": servo.get("rt"),
         "servo_exit_reason": servo.get("exit_reason"),
         "run_dir": str(run_dir),

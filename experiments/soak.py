@@ -31,9 +31,10 @@ def rss_mb(pid: int) -> float | None:
 
 
 def soak(minutes: float, out_dir: Path | None = None, controller: str = "enhanced", trajectory: str = "aggressive:0.6",
-         sample_s: float = 10.0, disturbance: str = "none", log=lambda s: None) -> dict:
+         sample_s: float = 10.0, disturbance: str = "none", rearm: bool = True, log=lambda s: None) -> dict:
     """Run the soak and return its report (see the module docstring; ``completed`` is False when
-    the servo stopped before ``minutes``, e.g. on a supervisor breach, whose reason is reported)."""
+    the servo stopped before ``minutes``). With ``rearm`` (the default) a supervisor stop is
+    followed by a re-arm (``servo_loop.rearm``): every one is listed under ``rearms``."""
     duration = float(minutes) * 60.0
     series: dict[str, list] = {"t_s": [], "servo": [], "dynamics_server": []}
     t_start = {"t": None}
@@ -50,7 +51,7 @@ def soak(minutes: float, out_dir: Path | None = None, controller: str = "enhance
                 series[role].append(rss_mb(pids[role]))
 
     opts = LaunchOptions(controller=controller, trajectory=trajectory, disturbance=disturbance, duration_s=duration,
-                         plots=False,
+                         plots=False, rearm=rearm,
                          record_every=10, out_dir=str(out_dir) if out_dir else None)
     s = launch(opts, log=log, watch=watch)
     run = Path(s["run_dir"])
@@ -74,15 +75,18 @@ def soak(minutes: float, out_dir: Path | None = None, controller: str = "enhance
     rejected = {k: v for k, v in link.items() if k in REJECT_KEYS and v}
     published = server["published"]
 
+    settle_s = min(30.0, duration / 4)  # the first seconds free start-up garbage (measured: -4 MB)
+
     def growth(role):
-        v = [x for x in series[role] if x is not None]
-        # from the first sample after the run started (compiled, warmed) to the last
+        v = [x for t, x in zip(series["t_s"], series[role]) if x is not None and t >= settle_s]
+        # from the first sample after the run has settled to the last
         return {"start_mb": v[0] if v else None, "end_mb": v[-1] if v else None,
-                "growth_mb": (v[-1] - v[0]) if len(v) >= 2 else None}
+                "growth_mb": (v[-1] - v[0]) if len(v) >= 2 else None, "from_s": settle_s}
 
     ran_s = float(c["t_s"][-1]) if c["t_s"].size else 0.0
     # the record keeps one tick in ten: the last kept row is within 10 ms of the end
-    completed = s.get("supervisor") is None and ran_s >= duration - 0.05
+    sup = s.get("supervisor") or {}
+    completed = sup.get("reason", "ok") == "ok" and ran_s >= duration - 0.05
     half = len(per_min) // 2
     return {
         "minutes": minutes,
@@ -93,6 +97,7 @@ def soak(minutes: float, out_dir: Path | None = None, controller: str = "enhance
         "exit_codes": s["exit_codes"],
         "left_running": s.get("left_running"),
         "supervisor": s.get("supervisor"),
+        "rearms": s.get("rearms"),
         "rss": {role: growth(role) for role in ("servo", "dynamics_server")},
         "rss_series_mb": series,
         "deadline_misses_per_minute": per_min,

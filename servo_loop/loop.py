@@ -140,7 +140,7 @@ class ServoLoop:
 
     def __init__(self, config: LoopConfig, drive: Drive, link, clock, controller: Controller, legs: LegTrajectory,
                  record, initial_dynamics, run_id: int = 0, probe=None, telemetry=None, supervisor=None,
-                 state_msg=None, hist=None, compensator=None, before_tick=None):
+                 state_msg=None, hist=None, compensator=None, before_tick=None, rearm=None):
         self.cfg = config
         self.drive = drive
         self.link = link
@@ -156,6 +156,8 @@ class ServoLoop:
         self.hist = hist  # LoopHistograms fed every tick (real-time runs)
         self.comp = compensator  # servo_loop.compensation.Compensator, or None
         self.before_tick = before_tick  # callable(loop, k, wake): test hooks (fault injection)
+        self.rearm = rearm  # servo_loop.rearm.Rearm (soak runs), or None: a breach ends the run
+        self.t_offset_s = 0.0  # the command runs this far behind the clock (time lost to re-arms)
         self.vel_dt_s = 0.0  # time between the last two encoder samples
         self.last_write_status = 0
         self.period_ns = int(round(config.period_s * 1e9))
@@ -306,8 +308,11 @@ class ServoLoop:
         prev = self._prev_wake
         dt = 0.0 if prev is None else (wake - prev) * 1e-9
         self._prev_wake = wake
+        if self.rearm is not None and self.rearm.active:
+            self.rearm.step(self, t_s, wake)
+        t_des = t_s - self.t_offset_s
         L = self.legs
-        desired_at(t_s, L.period_s, L.l, L.ld, L.ldd, self.l_d, self.ld_d, self.ldd_d)
+        desired_at(t_des, L.period_s, L.l, L.ld, L.ldd, self.l_d, self.ld_d, self.ldd_d)
         ctl = self.ctl
         if self.comp is not None and dyn.status != NONE:
             M, V, G = self.comp.apply(dyn, sample.position_m, self.vel.v)
@@ -347,7 +352,7 @@ class ServoLoop:
         row[7] = (c4 - c3) * 1e-3
         row[8] = (c5 - c4) * 1e-3
         row[9] = (c5 - c0) * 1e-3
-        i = min(int(round(t_s / L.period_s)), L.n - 1)
+        i = min(int(round(t_des / L.period_s)), L.n - 1)
         pack_row(row, _LEGS0, sample.position_m, self.vel.v, self.l_d, self.ld_d, ctl.s, u, ctl.phi_hat, _POSE_DES0,
                  L.pose[i], _W_HAT0, dyn.J, dyn.M, ctl.kind == 1)
         row[_SNAP_SEQ] = dyn.seq

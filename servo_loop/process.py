@@ -34,6 +34,7 @@ from spm_model import ParameterError
 
 from . import record as R
 from .controllers import Controller
+from .rearm import Rearm, RearmPolicy
 from .rt import RtSettings, apply_rt, effective_spin_us, release_rt
 
 CONFIG_NAME = "servo_config.json"
@@ -56,6 +57,7 @@ class ServoProcessConfig:
     allow_remote: bool = False
     run_id: int | None = None
     record_every: int = 1  # keep one tick in N in the per-tick record (soak runs)
+    rearm: dict | None = None  # RearmPolicy fields: re-arm after a supervisor stop (soak runs); None: never
 
     def __post_init__(self):
         from protocol.keys import validate_namespace
@@ -94,6 +96,16 @@ class ServoProcessConfig:
         if isinstance(self.record_every, bool) or not (isinstance(self.record_every, int)
                                                        and 1 <= self.record_every <= 1000):
             raise ParameterError("record_every", self.record_every, "must be an integer 1..1000")
+        if self.rearm is not None:
+            from .rearm import RearmPolicy
+
+            if not isinstance(self.rearm, dict):
+                raise ParameterError("rearm", self.rearm, "must be an object of RearmPolicy fields or null")
+            try:
+                RearmPolicy(**self.rearm)
+            except TypeError:
+                allowed = sorted(f.name for f in dataclasses.fields(RearmPolicy))
+                raise ParameterError("rearm", self.rearm, f"unknown re-arm settings; allowed keys: {allowed}") from None
 
     def to_json(self) -> str:
         d = dataclasses.asdict(self)
@@ -172,6 +184,7 @@ def summarize_servo(loop, link, hist, rt_applied: dict, reason: str, run_dir: Pa
         "snapshots_used": st.snapshots_used,
         "fallbacks": st.fallbacks,
         "supervisor": loop.supervisor.describe() if loop.supervisor is not None else None,
+        "rearms": None if loop.rearm is None else {"count": loop.rearm.count, "history": loop.rearm.history},
         "period_us": pct(cols["dt_us"][1:]),
         "wake_latency_us": pct(cols["wake_late_us"]),
         "tick_compute_us": pct(cols["compute_us"]),
@@ -288,7 +301,8 @@ def run(cfg: ServoProcessConfig, run_dir: Path) -> int:
                                              fallback_after_ms=cfg.fallback_after_ms),
                          drive, link, clock, Controller(setup.controller_cfg), setup.legs, rec,
                          StartupDynamics(setup.model), run_id=run_id, probe=probe, state_msg=state, hist=hist,
-                         compensator=setup.compensator(), supervisor=setup.supervisor(drive.peak_force_n))
+                         compensator=setup.compensator(), supervisor=setup.supervisor(drive.peak_force_n),
+                         rearm=None if cfg.rearm is None else Rearm(RearmPolicy(**cfg.rearm)))
         truth = (lambda: drive.plant.pose) if probe is not None else None
         tele = TelemetryPublisher(session, keys.telemetry, run_id, hist, truth_pose=truth)
 

@@ -142,6 +142,19 @@ class Supervisor:
         return f"quick stop: {REASONS[self.code]} (leg {self.leg + 1}, {self.value:.4g})" if self.leg >= 0 else \
             f"quick stop: {REASONS[self.code]} ({self.value:.4g})"
 
+    def reset(self, loop=None) -> None:
+        """Clear a breach and the checks' memory (``servo_loop.rearm``: the drive is enabled again)."""
+        self.code = OK
+        self.leg = -1
+        self.value = 0.0
+        self.t_breach = None
+        self._primed = False
+        self._frozen_since[:] = np.nan
+        self._sat_ticks = 0
+        self._stopping = False
+        if loop is not None:
+            self._last_misses = loop.stats.deadline_misses
+
     def describe(self) -> dict:
         return {"code": self.code, "reason": REASONS[self.code], "leg": self.leg + 1 if self.leg >= 0 else None,
                 "value": self.value, "t_s": self.t_breach}
@@ -162,6 +175,12 @@ class Supervisor:
         """Run the checks; on a breach command the quick stop (the drive then ignores ``u``)."""
         if self._stopping:
             if loop.drive.state in (DriveState.SWITCH_ON_DISABLED, DriveState.FAULT):
+                rearm = getattr(loop, "rearm", None)
+                if rearm is not None and rearm.active:
+                    return u  # holding or enabling again (servo_loop.rearm)
+                if rearm is not None and rearm.allowed():
+                    rearm.begin((wake - loop.t0_ns) * 1e-9, self.t_breach, self.describe())
+                    return u
                 loop.stop_requested = True
                 loop.stats.stopped_reason = f"supervisor: {self.state_name}"
             return u

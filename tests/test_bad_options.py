@@ -236,6 +236,8 @@ CONFIG_CASES = [
     ("rt-unknown-key", {**_SC, "rt": {"bogus": 1}}, ["rt", "bogus"]),
     ("rt-priority", {**_SC, "rt": {"priority": 500}}, ["priority", "500"]),
     ("rt-spin-negative", {**_SC, "rt": {"spin_us": -1}}, ["spin", "-1"]),
+    ("rearm-unknown-key", {**_SC, "rearm": {"bogus": 1}}, ["rearm", "bogus"]),
+    ("rearm-hold-negative", {**_SC, "rearm": {"hold_s": -1}}, ["hold_s", "-1"]),
     ("stale-after-negative", {**_SC, "stale_after_ms": -1}, ["stale_after_ms", "-1"]),
     ("record-every-zero", {**_SC, "record_every": 0}, ["record_every", "0"]),
     ("autostart-string", {**_SC, "autostart": "yes"}, ["autostart", "yes"]),

@@ -126,6 +126,37 @@ def test_after_a_90_ms_stall_the_smooth_reentry_keeps_the_platform_within_its_li
     assert out[np.inf][0] != "ok" and out[np.inf][1] == 0
 
 
+def test_a_soak_re_arms_after_a_breach_and_resumes_tracking():
+    # a 200 ms stall: the supervisor stops the platform (consecutive misses). With a re-arm policy
+    # (soak runs) the loop holds 1 s, enables the drive again, resumes the command from the breach
+    # and tracks as before; without one the run ends at the stop.
+    from servo_loop.rearm import Rearm, RearmPolicy
+
+    def run(rearm):
+        clk = VirtualClock()
+        clk.add_stall(3_000_000_000, 200_000_000)
+        setup = SimulationSetup(RunOptions(duration_s=8.0, trajectory="aggressive:0.6", disturbance="none"))
+        loop, plant = setup.build(clock=clk)
+        loop.rearm = Rearm(RearmPolicy()) if rearm else None
+        return loop, loop.run(), loop.rec.columns()
+
+    loop, stats, c = run(True)
+    assert loop.rearm.count == 1 and loop.rearm.history[0]["reason"] == "consecutive deadline misses"
+    h = loop.rearm.history[0]
+    assert h["resumed_s"] - h["stopped_s"] >= RearmPolicy().hold_s
+    assert stats.stopped_reason == "end of run" and c["t_s"][-1] == pytest.approx(8.0)
+    t = c["t_s"]
+    after = t > h["resumed_s"] + 0.5
+    for ax in ("x", "y", "z"):
+        e = np.abs(c[f"pose_true_{ax}"] - c[f"pose_des_{ax}"])
+        assert e[after].max() < 2 * e[t < 2.9].max() + 1e-4, ax  # tracking as before the stall
+    held = (t > h["stopped_s"]) & (t < h["resumed_s"])
+    assert np.all(c["drive_state"][held] != int(DriveState.OPERATION_ENABLED))  # disabled while held
+    loop, stats, c = run(False)
+    assert stats.stopped_reason.startswith("supervisor: quick stop: consecutive deadline misses")
+    assert c["t_s"][-1] < 4.0
+
+
 def test_a_stall_longer_than_the_watchdog_trips_the_drive_and_it_stops_itself():
     clk = VirtualClock()
     clk.add_stall(1_000_000_000, 600_000_000)

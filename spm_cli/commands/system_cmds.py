@@ -211,6 +211,8 @@ class Soak:
                             "docs/experiments.md for why not 1.2)")
         p.add_argument("--disturbance", default="none", metavar="forces|base-motion|none|FILE.csv",
                        help="default none (margin for the catch-up after this VM's stalls; docs/experiments.md)")
+        p.add_argument("--no-rearm", action="store_true",
+                       help="end at the first supervisor stop instead of re-arming (servo_loop/rearm.py)")
         p.add_argument("--sample", type=_number("--sample", 1, 600, "s"), default=10.0,
                        help="resident-memory sampling period (s)")
         p.add_argument("--out", default=None, metavar="DIR", help="run directory")
@@ -234,7 +236,7 @@ class Soak:
             raise ParameterError("--trajectory", args.trajectory, f"cannot run for --minutes {args.minutes:g}: "
                                                                   f"{e.allowed}") from None
         res = soak(args.minutes, Path(args.out) if args.out else None, args.controller, args.trajectory, args.sample,
-                   disturbance=args.disturbance, log=lambda m: print(m, file=__import__("sys").stderr))
+                   disturbance=args.disturbance, rearm=not args.no_rearm, log=lambda m: print(m, file=__import__("sys").stderr))
         if args.json:
             emit_json({k: v for k, v in res.items() if k != "rss_series_mb"})
         else:
@@ -246,6 +248,10 @@ class Soak:
             print(f"  deadline misses per minute: {res['deadline_misses_per_minute']} "
                   f"(trend {res['misses_trend_per_minute2']} per min^2)")
             print(f"  snapshots: {res['snapshots']}")
+            r = res.get("rearms") or {}
+            if r.get("count"):
+                print(f"  re-armed {r['count']} times after: "
+                      + ", ".join(f"{h['reason']} at {h['t_s']:.1f} s" for h in r["history"]))
         ok = res["exit_codes"] == {"servo": 0, "dynamics_server": 0} and not res["left_running"] and res["completed"]
         return 0 if ok else 1
 
