@@ -10,7 +10,8 @@ consecutive misses     one wake-up skipped more than ``max_consecutive_misses`` 
 encoder jump           a leg moved more than ``max_leg_speed_mps * 4`` in one tick   2.4 m/s
 frozen encoder         a leg's count unchanged ``frozen_encoder_s`` while its        50 ms,
                        command moves faster than ``frozen_min_rate_mps``            20 mm/s
-leg soft limits        a measured leg within ``soft_margin_m`` of the stroke         0.3 mm
+leg soft limits        a measured leg within ``soft_margin_m`` of the stroke, unless   0.3 mm
+                       its command is back inside and it is not moving outward
 leg speed              a measured leg rate above ``max_leg_speed_mps``               0.6 m/s
 tracking error         a leg's error above ``max_tracking_error_m``                  25 mm
 force saturation       commands beyond the drive's peak in ``saturation_s`` worth   50 ms (50
@@ -98,7 +99,9 @@ def leg_checks(counts, prev_counts, primed, position, vel, l_d, ld_d, u, q, dt_s
         prev_counts[j] = counts[j]
     for j in range(6):
         lj = position[j]
-        if lj < lo or lj > hi:
+        # beyond a soft limit is a breach unless the leg is being brought back: its command lies
+        # inside the leg and it is not moving further out (a re-armed soak, or an overshoot)
+        if (lj < lo and not (l_d[j] > lj and vel[j] >= 0.0)) or (lj > hi and not (l_d[j] < lj and vel[j] <= 0.0)):
             out[0], out[1], out[2] = 5.0, j, lj
             return True
         if abs(vel[j]) > max_speed:

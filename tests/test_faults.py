@@ -188,3 +188,20 @@ def test_a_command_driving_a_leg_into_its_end_stop_at_run_time_is_stopped_at_the
     assert loop.supervisor.describe()["leg"] == 1
     g = loop.legs  # noqa: F841
     assert loop.drive.over_travel_events == 0
+
+
+@pytest.mark.parametrize("l_d_m, vel_mps, breach", [(0.8930, 0.0, False), (0.8930, -0.01, False),
+                                                     (0.8930, 0.01, True), (0.8940, 0.0, True)])
+def test_a_leg_beyond_its_soft_limit_may_be_brought_back_but_not_pushed_on(l_d_m, vel_mps, breach):
+    # leg 1 stopped 0.2 mm beyond the upper soft limit (0.8933 m here): with its command back
+    # inside and not moving outward it is being brought back (a re-armed soak); otherwise a breach
+    from servo_loop.supervisor import leg_checks
+
+    pos, vel, l_d = np.full(6, 0.85), np.zeros(6), np.full(6, 0.85)
+    pos[0], vel[0], l_d[0] = 0.8935, vel_mps, l_d_m
+    out = np.zeros(3)
+    hit = leg_checks(np.zeros(6, dtype=np.int64), np.zeros(6, dtype=np.int64), False, pos, vel, l_d, np.zeros(6),
+                     np.zeros(6), 2e-6, 1e-3, 1.0, 0.80, 0.8933, 0.6, 0.025, 0.05, 0.02, np.full(6, np.nan), out)
+    assert hit == breach
+    if breach:
+        assert out[0] == 5.0 and out[1] == 0
