@@ -501,6 +501,16 @@ def _num(v):
     return f if np.isfinite(f) else None
 
 
+def _spaced_ticks(pos: np.ndarray, min_ratio: float = 1.25) -> list[float]:
+    """The distinct positive x values, leaving out any within ``min_ratio`` of the previous tick
+    (a measured 5.018 ms beside a simulated 5 ms would print over each other on a log axis)."""
+    out: list[float] = []
+    for v in np.unique(pos):
+        if not out or v / out[-1] >= min_ratio:
+            out.append(float(v))
+    return out
+
+
 def sweep_figure(rows: list[dict], out_path: Path, x_key: str = "staleness_ms",
                  y_keys=("rms_x_mm", "rms_y_mm", "rms_z_mm", "max_abs_s"), group_key: str = "controller") -> Path:
     """One subplot per ``y_keys`` entry against ``x_key`` on a log axis, one line per ``group_key`` value.
@@ -579,13 +589,14 @@ def sweep_figure(rows: list[dict], out_path: Path, x_key: str = "staleness_ms",
             sep = float(np.sqrt(x_zero * pos.min())) if pos.size else x_zero * 1.5
             ax.axvline(sep, color="0.5", linestyle=":", linewidth=1.0)
             ax.set_xlim(left=x_zero / 1.6)
-            ticks = [x_zero] + [v for v in np.unique(pos)]
-            ax.set_xticks(ticks)
-            ax.set_xticklabels(["0"] + [f"{v:g}" for v in np.unique(pos)])
+            tv = _spaced_ticks(pos)
+            ax.set_xticks([x_zero] + tv)
+            ax.set_xticklabels(["0"] + [f"{v:.3g}" for v in tv])
             ax.xaxis.set_minor_locator(ticker.NullLocator())
         elif pos.size:
-            ax.set_xticks(np.unique(pos))
-            ax.set_xticklabels([f"{v:g}" for v in np.unique(pos)])
+            tv = _spaced_ticks(pos)
+            ax.set_xticks(tv)
+            ax.set_xticklabels([f"{v:.3g}" for v in tv])
             ax.xaxis.set_minor_locator(ticker.NullLocator())
         ally = np.array(all_y)
         if ally.size and np.all(ally > 0) and ally.max() / ally.min() > 10:  # groups decades apart

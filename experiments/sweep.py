@@ -415,10 +415,12 @@ def write_outputs(out_dir: Path, res: dict) -> None:
                           for r in per], plots / "update_period.png", x_key="period_ms")
         real = [r for r in rows if r.get("source") == "launch"]
         if real:
-            sweep_figure(real + [r for r in const if r["controller"] in {x["controller"] for x in real}
-                                 and r["trajectory"] in {x["trajectory"] for x in real}
-                                 and r["disturbance"] == "forces" and r["payload_error"] == 0.0
-                                 and r["compensation"] == "none"],
+            sim = [r for r in const if r["controller"] in {x["controller"] for x in real}
+                   and r["trajectory"] in {x["trajectory"] for x in real}
+                   and r["disturbance"] == "forces" and r["payload_error"] == 0.0 and r["compensation"] == "none"]
+            # one line per controller and system: the real one solid beside its simulation
+            sweep_figure([{**r, "controller": f"{r['controller']} (real)"} for r in real]
+                         + [{**r, "controller": f"{r['controller']} (simulated)"} for r in sim],
                          plots / "real_vs_simulated.png")
     except Exception as e:  # noqa: BLE001 -- figures are derived; the data is already written
         (out_dir / "plots_error.txt").write_text(f"{type(e).__name__}: {e}\n")
