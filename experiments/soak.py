@@ -65,6 +65,11 @@ def soak(minutes: float, out_dir: Path | None = None, controller: str = "enhance
             prev = missed[minute == m - 1][-1] if m > 0 and np.any(minute == m - 1) else 0.0
             per_min.append(float(sel[-1] - prev))
     slope = float(np.polyfit(np.arange(len(per_min)), per_min, 1)[0]) if len(per_min) >= 3 else None
+    # Missed deadlines count this machine's stalls as much as the software. What the software
+    # alone does is its own cost per tick: its median per minute, and that median's trend.
+    comp_min = [float(np.median(c["compute_us"][minute == m])) for m in range(len(per_min))
+                if np.any(minute == m)]
+    comp_slope = float(np.polyfit(np.arange(len(comp_min)), comp_min, 1)[0]) if len(comp_min) >= 3 else None
     import json
 
     servo = json.loads((run / "servo.json").read_text())
@@ -102,6 +107,8 @@ def soak(minutes: float, out_dir: Path | None = None, controller: str = "enhance
         "rss_series_mb": series,
         "deadline_misses_per_minute": per_min,
         "misses_trend_per_minute2": slope,
+        "tick_compute_us_p50_per_minute": comp_min,
+        "tick_compute_trend_us_per_minute": comp_slope,
         "misses_first_half_mean": float(np.mean(per_min[:half])) if half else None,
         "misses_second_half_mean": float(np.mean(per_min[half:])) if half else None,
         "stalls": s.get("stalls"),
