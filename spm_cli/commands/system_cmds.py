@@ -238,7 +238,7 @@ class Soak:
         res = soak(args.minutes, Path(args.out) if args.out else None, args.controller, args.trajectory, args.sample,
                    disturbance=args.disturbance, rearm=not args.no_rearm, log=lambda m: print(m, file=__import__("sys").stderr))
         if args.json:
-            emit_json({k: v for k, v in res.items() if k != "rss_series_mb"})
+            emit_json(res)  # with the RSS series (every --sample s): a slow leak shows as a slope
         else:
             print(f"soak {args.minutes:g} min: ran {res['ran_minutes']:.2f} min "
                   f"({'completed' if res['completed'] else 'NOT completed: ' + str(res['supervisor'])}), "
