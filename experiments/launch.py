@@ -89,10 +89,13 @@ class LaunchOptions(RunConfig):
 class Child:
     """One child process in its own process group, its ready line read by a thread."""
 
-    def __init__(self, name: str, argv: list, run_dir: Path, env=None):
+    def __init__(self, name: str, argv: list, run_dir: Path, env=None, **popen):
+        """``popen``: further ``subprocess.Popen`` arguments (the tests add ``cwd``, ``preexec_fn``)."""
         self.name = name
-        self.err = open(run_dir / f"{name}.stderr", "wb")
-        self.p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=self.err, start_new_session=True, env=env)
+        self.err_path = Path(run_dir) / f"{name}.stderr"
+        self.err = open(self.err_path, "wb")
+        self.p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=self.err, start_new_session=True, env=env,
+                                  **popen)
         self.lines: list[dict] = []
         self._cv = threading.Condition()
         self._t = threading.Thread(target=self._read, daemon=True)

@@ -23,13 +23,15 @@ REPLAY_LATE_US = 200.0  # wake-ups (and writes) later than this are re-played on
 
 
 class TraceSchedule:
-    def __init__(self, source: dict, stalls: list, max_lag: int, period_ns: int, name: str):
+    def __init__(self, source: dict, stalls: list, max_lag: int, period_ns: int, name: str,
+                 write_delays: dict | None = None):
         self.source = source  # tick index -> tick index of the state the snapshot came from
         self.stalls = stalls  # (deadline index, late_ns)
         self.max_lag = max_lag
         self.period_ns = period_ns
         self.name = name
-        self.write_delays: dict[int, int] = {}  # tick index -> ns from wake-up to drive write (> REPLAY_LATE_US)
+        # tick index -> ns from wake-up to drive write (> REPLAY_LATE_US)
+        self.write_delays: dict[int, int] = write_delays or {}
 
     @classmethod
     def load(cls, run_dir, period_s: float = 1e-3) -> "TraceSchedule":
@@ -49,9 +51,8 @@ class TraceSchedule:
         # the time from each wake-up to the drive write (read + poll + update), where it was long
         to_write = c["read_us"] + c["poll_us"] + c["update_us"]
         writes = {int(k): int(w * 1e3) for k, w in zip(tick, to_write) if w > REPLAY_LATE_US}
-        out = cls(source, stalls, int(lag[new].max()) if new.any() else 0, int(round(period_s * 1e9)), str(run_dir))
-        out.write_delays = writes
-        return out
+        return cls(source, stalls, int(lag[new].max()) if new.any() else 0, int(round(period_s * 1e9)), str(run_dir),
+                   writes)
 
     def clock(self) -> VirtualClock:
         """A virtual clock that wakes late where the real loop did (the loop's t0 is one period after 0)."""

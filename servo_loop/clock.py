@@ -60,7 +60,7 @@ class VirtualClock:
 # vCPU came back with cold caches. Spinning the whole period (yielding to other threads) keeps
 # the tick at ~30-50 us, at the price of one busy core. Machines without this effect can
 # sleep most of the period: ``--spin-us 150`` (and under ``--rt`` it sleeps: see ``servo_loop.rt``).
-DEFAULT_SPIN_US = 1e9  # = servo_loop.rt.FULL_PERIOD_SPIN_US
+DEFAULT_SPIN_US = 1e9  # no sleep at all: spin (and yield) the whole period
 
 
 class RealClock:

@@ -352,7 +352,7 @@ def run(cfg: ServoProcessConfig, run_dir: Path) -> int:
             _announce("done", run_id=run_id, reason=stop["reason"], ran=False)
             return 0 if stop["requested"] else 3
         rt_applied = apply_rt(rt)
-        rt_applied["spin_us"] = effective_spin_us(rt)
+        rt_applied["spin_us"] = clock.spin_ns * 1e-3
         try:
             loop.stop_requested = stop["requested"]
             loop.run()

@@ -25,9 +25,10 @@ from dataclasses import dataclass
 
 from spm_model import ParameterError
 
+from .clock import DEFAULT_SPIN_US as FULL_PERIOD_SPIN_US  # no sleep: spin (and yield) the whole period
+
 MCL_CURRENT, MCL_FUTURE = 1, 2
 RT_SPIN_US = 300.0  # spin before each deadline under SCHED_FIFO (the rest of the period sleeps)
-FULL_PERIOD_SPIN_US = 1e9  # no sleep at all: spin (and yield) the whole period
 
 
 @dataclass(frozen=True)

@@ -124,19 +124,13 @@ class Supervisor:
         self.hi = stroke_m[1] - limits.soft_margin_m
         self.peak = float(peak_force_n)
         self.period_s = period_s
-        self.code = OK
-        self.leg = -1
-        self.value = 0.0
-        self.t_breach = None
         self._prev_counts = np.zeros(6, dtype=np.int64)
-        self._primed = False
-        self._frozen_since = np.full(6, np.nan)
-        self._sat_ticks = 0  # consecutive ticks whose previous command the drive clipped
+        self._frozen_since = np.empty(6)
         self._sat_limit_ticks = max(1, int(round(limits.saturation_s / period_s)))
         self._out = np.zeros(3)
         self._last_misses = 0
-        self._stopping = False
         self.breaches = 0
+        self.reset()
 
     @property
     def state_name(self) -> str:
@@ -153,7 +147,7 @@ class Supervisor:
         self.t_breach = None
         self._primed = False
         self._frozen_since[:] = np.nan
-        self._sat_ticks = 0
+        self._sat_ticks = 0  # consecutive ticks whose previous command the drive clipped
         self._stopping = False
         if loop is not None:
             self._last_misses = loop.stats.deadline_misses
@@ -178,7 +172,7 @@ class Supervisor:
         """Run the checks; on a breach command the quick stop (the drive then ignores ``u``)."""
         if self._stopping:
             if loop.drive.state in (DriveState.SWITCH_ON_DISABLED, DriveState.FAULT):
-                rearm = getattr(loop, "rearm", None)
+                rearm = loop.rearm
                 if rearm is not None and rearm.active:
                     return u  # holding or enabling again (servo_loop.rearm)
                 if rearm is not None and rearm.allowed():

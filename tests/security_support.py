@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.launch import Child
+
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
 CONFIG_LOG_ENV = "SPM_ZENOH_CONFIG_LOG"
@@ -41,48 +43,24 @@ def _die_with_parent(sig: int) -> None:
         pass
 
 
-class Proc:
-    """A child process in its own process group; its stdout JSON lines collected by a thread."""
+class Proc(Child):
+    """A child process in its own process group, its stdout JSON lines collected by a thread
+    (``experiments.launch.Child``), that dies with the test process and fails the test loudly."""
 
     def __init__(self, argv: list[str], log_dir: Path, name: str, env: dict | None = None,
                  death_signal: int = signal.SIGKILL):
-        self.name = name
+        super().__init__(name, argv, log_dir, env, stdin=subprocess.DEVNULL, cwd=ROOT,
+                         preexec_fn=lambda: _die_with_parent(death_signal))
         self.argv = argv
-        self.err_path = Path(log_dir) / f"{name}.stderr"
-        self._err = open(self.err_path, "wb")
-        self.p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=self._err, stdin=subprocess.DEVNULL,
-                                  start_new_session=True, cwd=ROOT, env=env,
-                                  preexec_fn=lambda: _die_with_parent(death_signal))
         self.pid = self.p.pid
-        self.lines: list[dict] = []
-        self._cv = threading.Condition()
-        self._t = threading.Thread(target=self._read, daemon=True)
-        self._t.start()
-
-    def _read(self):
-        for raw in self.p.stdout:
-            try:
-                d = json.loads(raw)
-            except ValueError:
-                continue
-            with self._cv:
-                self.lines.append(d)
-                self._cv.notify_all()
-        with self._cv:
-            self._cv.notify_all()
 
     def wait_event(self, event: str, timeout_s: float) -> dict:
         """The first ``{"event": event}`` line; fails the test (with the stderr tail) on timeout or exit."""
-        end = time.monotonic() + timeout_s
-        with self._cv:
-            while True:
-                for d in self.lines:
-                    if d.get("event") == event:
-                        return d
-                if time.monotonic() >= end or (self.p.poll() is not None and not self._t.is_alive()):
-                    break
-                self._cv.wait(0.1)
-        raise AssertionError(f"{self.name}: no {event!r} line (exit code {self.p.poll()}); stderr:\n{self.stderr()}")
+        d = super().wait_event(event, timeout_s)
+        if d is None:
+            raise AssertionError(f"{self.name}: no {event!r} line (exit code {self.p.poll()}); "
+                                 f"stderr:\n{self.stderr()}")
+        return d
 
     def stderr(self, tail: int = 3000) -> str:
         try:
@@ -109,7 +87,7 @@ class Proc:
             self.signal_group(signal.SIGKILL)
             rc = self.p.wait(5.0)
         self.signal_group(signal.SIGKILL)  # stragglers of the group, if any
-        self._err.close()
+        self.err.close()
         return rc
 
 

@@ -86,18 +86,15 @@ class Sweep:
             raise ParameterError("--delays", args.delays, "injected delays must be >= 0 ms")
         cfg = quick_config() if args.quick else SweepConfig()
         changes = {}
-        if args.controllers is not None:
-            changes["controllers"] = _names("--controllers", args.controllers)
-        if args.trajectories is not None:
-            changes["trajectories"] = _names("--trajectories", args.trajectories)
-        if args.ages is not None:
-            changes["ages_ms"] = _floats("--ages", args.ages)
-        if args.disturbances is not None:
-            changes["disturbances"] = _names("--disturbances", args.disturbances)
-        if args.payload_errors is not None:
-            changes["payload_errors"] = _floats("--payload-errors", args.payload_errors)
-        if args.compensation is not None:
-            changes["compensations"] = _names("--compensation", args.compensation)
+        # (argument, SweepConfig field, option, parser) of the comma-separated grid axes
+        for attr, field, opt, parse in (("controllers", "controllers", "--controllers", _names),
+                                        ("trajectories", "trajectories", "--trajectories", _names),
+                                        ("ages", "ages_ms", "--ages", _floats),
+                                        ("disturbances", "disturbances", "--disturbances", _names),
+                                        ("payload_errors", "payload_errors", "--payload-errors", _floats),
+                                        ("compensation", "compensations", "--compensation", _names)):
+            if getattr(args, attr) is not None:
+                changes[field] = parse(opt, getattr(args, attr))
         if args.trace:
             changes["traces"] = tuple(args.trace)
         if args.duration is not None:
