@@ -13,6 +13,9 @@ written after it was computed from the same (old) reading.
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 
 from servo_loop.clock import VirtualClock
@@ -20,6 +23,19 @@ from servo_loop.record import load_record
 from spm_model import ParameterError
 
 REPLAY_LATE_US = 200.0  # wake-ups (and writes) later than this are re-played on the virtual clock
+
+
+def _end_wake_late_us(run_dir) -> float:
+    """How late the servo woke after the run's last deadline (``servo.json``; 0 if it ended on a tick).
+
+    A stall that runs past the end leaves no row in the record, only its missed deadlines in the
+    servo's summary. Runs recorded before the summary carried it replay without it.
+    """
+    try:
+        servo = json.loads((Path(run_dir) / "servo.json").read_text())
+        return float(servo.get("end_wake_late_us") or 0.0)
+    except (OSError, ValueError, TypeError, AttributeError):
+        return 0.0
 
 
 class TraceSchedule:
@@ -47,7 +63,10 @@ class TraceSchedule:
         lag = np.rint(c["staleness_ms"] / p_ms).astype(np.int64)
         source = {int(k): int(k - g) for k, g, n in zip(tick, lag, new) if n}
         prev = np.r_[-1, tick[:-1]]
-        stalls = [(int(p + 1), int(L * 1e3)) for p, L in zip(prev, c["wake_late_us"]) if L > REPLAY_LATE_US]
+        stalls = [(int(p + 1), int(round(L * 1e3))) for p, L in zip(prev, c["wake_late_us"]) if L > REPLAY_LATE_US]
+        end = _end_wake_late_us(run_dir)
+        if end > REPLAY_LATE_US:  # the run ended inside a stall: its deadlines were missed, no tick recorded it
+            stalls.append((int(tick[-1] + 1), int(round(end * 1e3))))
         # the time from each wake-up to the drive write (read + poll + update), where it was long
         to_write = c["read_us"] + c["poll_us"] + c["update_us"]
         writes = {int(k): int(w * 1e3) for k, w in zip(tick, to_write) if w > REPLAY_LATE_US}

@@ -125,7 +125,8 @@ class NullLink:
 @dataclass
 class LoopStats:
     ticks: int = 0
-    deadline_misses: int = 0  # deadlines skipped because a tick woke a full period late or more
+    deadline_misses: int = 0  # deadlines of the run skipped because a tick woke a full period late or more
+    end_late_ns: int = 0  # how late the wake-up was that came after the run's last deadline (0: it ended on a tick)
     overruns: int = 0  # ticks whose work ended after the next deadline
     limited_ticks: int = 0
     stalls: int = 0  # wake-ups more than 5 ms late
@@ -260,10 +261,12 @@ class ServoLoop:
             wake = clock.sleep_until(deadline)
             late = wake - deadline  # the wake-up latency against the deadline the loop slept for
             if late >= P:
-                skipped = late // P
+                skipped = min(late // P, n - k)  # only the run's own deadlines are missed
                 k += skipped
                 self.stats.deadline_misses += skipped
                 if k >= n:
+                    # woke after the run's end: no tick follows, so only here is this stall known
+                    self.stats.end_late_ns = late
                     break
             self.tick(k, wake, late)
             k += 1

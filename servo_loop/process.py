@@ -177,6 +177,7 @@ def summarize_servo(loop, link, hist, rt_applied: dict, reason: str, run_dir: Pa
         "exit_reason": reason,
         "ticks": st.ticks,
         "deadline_misses": st.deadline_misses,
+        "end_wake_late_us": st.end_late_ns * 1e-3,  # a stall that ended the run (no tick after it)
         "reentries": loop.ctl.reentries,
         "overruns": st.overruns,
         "stalls": {"count": st.stalls, "longest_ms": st.longest_stall_ms},

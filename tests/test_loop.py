@@ -64,3 +64,13 @@ def test_fast_state_encoder_gives_the_bytes_of_the_general_encoder():
     s.leg_rates_mps[2] = np.nan  # falls back to the general encoder, which refuses it
     with pytest.raises(ValueError):
         enc(s)
+
+
+def test_a_stall_past_the_end_misses_only_the_runs_own_deadlines():
+    # woken 30 ms late 10 ms before the end: 10 deadlines were missed, not 30, and the lateness is kept
+    loop, stats, c = _run_with_stall(290, 30)
+    assert stats.ticks + stats.deadline_misses == loop.n_ticks
+    assert stats.end_late_ns == 30_000_000
+    assert c["tick"][-1] < 290
+    loop, stats, _ = _run_with_stall(100, 50)
+    assert stats.end_late_ns == 0  # ended on a tick

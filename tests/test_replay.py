@@ -68,3 +68,25 @@ def test_replay_reproduces_the_timing(real_and_replay):
     real, replay, *_ = real_and_replay
     assert replay["deadline_misses"] == real["loop"]["deadline_misses"]
     assert replay["staleness_ms"]["p50"] == pytest.approx(real["staleness_ms"]["p50"], abs=1.0)
+
+
+def test_the_replay_skips_the_same_deadlines_as_the_recorded_run(tmp_path):
+    # a "real" run (virtual here: deterministic) with a stall mid-run and one that outlasts the
+    # run; the replay of its directory must tick on exactly the same deadlines
+    from experiments.simulate import RunOptions, SimulationSetup, write_run_dir
+    from servo_loop.clock import VirtualClock
+
+    opts = RunOptions(duration_s=0.3, staleness="pc:2:3")
+    clock = VirtualClock()
+    clock.add_stalls([(100_000_000, 20_400_000), (290_000_000, 30_000_000)])
+    loop, _ = SimulationSetup(opts).build(clock=clock)
+    st = loop.run()
+    cols = loop.rec.columns()
+    write_run_dir(tmp_path, {}, cols, opts)
+    (tmp_path / "servo.json").write_text(json.dumps({"deadline_misses": st.deadline_misses,
+                                                     "end_wake_late_us": st.end_late_ns * 1e-3}))
+    rloop, _ = SimulationSetup(RunOptions(duration_s=0.3, staleness=f"trace:{tmp_path}")).build()
+    rst = rloop.run()
+    assert st.deadline_misses == 20 + 12  # 20 mid-run; deadlines 289-300 at the end (t0 is one period in)
+    assert rst.deadline_misses == st.deadline_misses
+    assert np.array_equal(rloop.rec.columns()["tick"], cols["tick"])
