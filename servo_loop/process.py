@@ -160,6 +160,18 @@ def _warm(setup, loop) -> None:
         loop.probe(np.zeros(len(R.COLUMNS)))
 
 
+STALL_LIST_MAX = 100
+
+
+def _stall_list(cols) -> list:
+    """``[[t_s, late_ms], ...]``: the wake-ups over 5 ms late, in time order (the longest 100 if more)."""
+    late = cols["wake_late_us"] if cols["t_s"].size else np.zeros(0)
+    i = np.flatnonzero(late > 5_000.0)
+    if i.size > STALL_LIST_MAX:
+        i = np.sort(i[np.argsort(late[i])[-STALL_LIST_MAX:]])
+    return [[round(float(cols["t_s"][j]), 6), round(float(late[j]) * 1e-3, 3)] for j in i]
+
+
 def summarize_servo(loop, link, hist, rt_applied: dict, reason: str, run_dir: Path) -> dict:
     cols = R.load_record(run_dir)
     new = cols["snap_new"] > 0 if cols["t_s"].size else np.zeros(0, bool)
@@ -180,7 +192,7 @@ def summarize_servo(loop, link, hist, rt_applied: dict, reason: str, run_dir: Pa
         "end_wake_late_us": st.end_late_ns * 1e-3,  # a stall that ended the run (no tick after it)
         "reentries": loop.ctl.reentries,
         "overruns": st.overruns,
-        "stalls": {"count": st.stalls, "longest_ms": st.longest_stall_ms},
+        "stalls": {"count": st.stalls, "longest_ms": st.longest_stall_ms, "list": _stall_list(cols)},
         "limited_ticks": st.limited_ticks,
         "snapshots_used": st.snapshots_used,
         "fallbacks": st.fallbacks,
