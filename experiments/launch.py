@@ -349,7 +349,9 @@ def summarize_run(run_dir: Path, setup: RunSetup, opts: LaunchOptions, rc_servo,
         "transport_us": {k: v for k, v in _pct(cols["snap_transport_us"][new]).items()},
         "dynamics_compute_us": {k: v for k, v in (server.get("compute_us") or {}).items()},
         "dynamics_cycle_us": server.get("cycle_us"),
-        "stalls": servo.get("stalls"),
+        # the keys (count, longest ms); servo.json also lists each stall with its time
+        "stalls": {k: v for k, v in servo["stalls"].items() if k in ("count", "longest_ms")}
+        if servo.get("stalls") else None,
         "reentries": servo.get("reentries"),  # smooth re-entries after stalls (servo_loop.controllers)
         "boundary_exits": metrics.boundary_exits_vs_stalls(cols, setup.controller_cfg.smc.s0_mps),
         "snapshots": {"published": server.get("published"), "used": int(new.sum()),
