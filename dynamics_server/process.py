@@ -65,7 +65,13 @@ class ServerConfig:
 
 
 class ServerStats:
-    """What the server reports about itself: counts, kernel compute time and cycle time."""
+    """What the server reports about itself: counts, kernel compute time and cycle time.
+
+    The per-cycle times are kept for the last ``keep`` cycles (a ring: ~9 min at 2-3 ms per
+    cycle), and the buffers are written through once here, so that their pages are resident
+    from the start. Left as ``np.zeros`` (pages mapped on first write) they showed in a soak as
+    a steady growth of the server's RSS, ~0.3 MB/min, until the 3.2 MB were filled.
+    """
 
     def __init__(self, keep: int = 200_000):
         self.cycles = 0
@@ -76,20 +82,20 @@ class ServerStats:
         self.fk_failed = 0
         self.publish_errors = 0
         self.states_seen = 0
-        self.compute_us = np.zeros(keep)
-        self.cycle_us = np.zeros(keep)
-        self.n = 0
+        self.compute_us = np.full(keep, np.nan)  # np.full writes every page: resident now, not later
+        self.cycle_us = np.full(keep, np.nan)
+        self.n = 0  # cycles added (the ring holds the last min(n, keep))
         self.longest_gap_ms = 0.0
 
     def add(self, compute_us: float, cycle_us: float) -> None:
-        if self.n < self.compute_us.size:
-            self.compute_us[self.n] = compute_us
-            self.cycle_us[self.n] = cycle_us
-            self.n += 1
+        i = self.n % self.compute_us.size
+        self.compute_us[i] = compute_us
+        self.cycle_us[i] = cycle_us
+        self.n += 1
 
     def summary(self) -> dict:
         def pct(a):
-            a = a[: self.n]
+            a = a[: min(self.n, a.size)]
             if a.size == 0:
                 return {"p50": None, "p99": None, "max": None}
             return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
