@@ -354,6 +354,7 @@ def summarize_run(run_dir: Path, setup: RunSetup, opts: LaunchOptions, rc_servo,
         if servo.get("stalls") else None,
         "reentries": servo.get("reentries"),  # smooth re-entries after stalls (servo_loop.controllers)
         "boundary_exits": metrics.boundary_exits_vs_stalls(cols, setup.controller_cfg.smc.s0_mps),
+        "rms_error_away_from_stalls": metrics.rms_away_from_stalls(cols),
         "snapshots": {"published": server.get("published"), "used": int(new.sum()),
                       "arrived": (servo.get("link") or {}).get("arrived"),
                       "superseded": (servo.get("link") or {}).get("superseded"),

@@ -130,3 +130,38 @@ def boundary_exits_vs_stalls(cols, s0_mps: float, stall_ms: float = 5.0, window_
     near = (idx >= 0) & ((t[out] - stall_t[np.maximum(idx, 0)]) <= window_ms * 1e-3)
     return {"ticks_outside": int(out.sum()), "not_near_stall": int((~near).sum()), "stalls": int(stall_t.size),
             "window_ms": window_ms}
+
+
+STALL_MS = 5.0  # a wake-up later than this is a stall
+AFTER_STALL_S = 0.1  # how long a stall's aftermath lasts (the loop's time constants are ~23 ms)
+
+
+def away_from_stalls(cols, stall_ms: float = STALL_MS, after_s: float = AFTER_STALL_S,
+                     stall_t_s=None) -> np.ndarray:
+    """(n,) bool: the ticks not within ``after_s`` after (or 2 ms before) a wake-up ``stall_ms`` late.
+
+    ``stall_t_s``: the stalls' times (s) to use instead of this record's own (e.g. a real run's,
+    applied to its replay).
+    """
+    t = cols["t_s"]
+    keep = np.ones(t.size, bool)
+    stalls = t[cols["wake_late_us"] > stall_ms * 1e3] if stall_t_s is None else stall_t_s
+    for ts in stalls:
+        keep &= ~((t >= ts - 0.002) & (t < ts + after_s))
+    return keep
+
+
+def rms_away_from_stalls(cols, stall_ms: float = STALL_MS, after_s: float = AFTER_STALL_S) -> dict:
+    """RMS pose errors (mm, deg) over the ticks away from stalls, and the share of ticks that is.
+
+    On this kind of machine the tracking of a real-time run is the controller's plus what the
+    stalls did (a stall holds the force for its whole length); this separates the two. The
+    supervisor-stopped tail is left out as in ``summarize``.
+    """
+    cols, _, _ = controlled_part(cols)
+    keep = away_from_stalls(cols, stall_ms, after_s)
+    e = pose_errors(cols)[keep]
+    out = {k: (float(np.sqrt(np.mean(e[:, i] ** 2))) if e.size else None) for i, (k, _) in enumerate(AXES)}
+    out.update({"fraction_of_ticks": float(keep.mean()) if keep.size else 0.0, "stall_ms": stall_ms,
+                "after_ms": after_s * 1e3})
+    return out

@@ -7,6 +7,7 @@ import sys
 import numpy as np
 import pytest
 
+from experiments.metrics import away_from_stalls
 from process_support import retry_spoiled
 from servo_loop.record import load_record
 
@@ -43,10 +44,7 @@ def real_and_replay(tmp_path_factory):
 
 
 def _rms_without_stalls(c, stall_t_s):
-    t = c["t_s"]
-    keep = np.ones(t.size, bool)
-    for ts in stall_t_s:
-        keep &= ~((t >= ts - 0.002) & (t < ts + AFTER_S))
+    keep = away_from_stalls(c, after_s=AFTER_S, stall_t_s=stall_t_s)
     return {a: float(np.sqrt(np.mean((c[f"pose_true_{a}"][keep] - c[f"pose_des_{a}"][keep]) ** 2))) for a in AXES}, \
         keep.mean()
 

@@ -24,6 +24,10 @@ def launch_table(s: dict) -> str:
     if b:
         lines.append(f"ticks outside the boundary layer: {b['ticks_outside']}, of which {b['not_near_stall']} not within "
                      f"{b['window_ms']:g} ms after a stall")
+    a = s.get("rms_error_away_from_stalls")
+    if a and a.get("x_mm") is not None:
+        lines.append(f"rms error away from stalls ({100 * a['fraction_of_ticks']:.0f}% of ticks not within "
+                     f"{a['after_ms']:g} ms after one): x {a['x_mm']:.3f} y {a['y_mm']:.3f} z {a['z_mm']:.3f} mm")
     lines.append(f"exit codes {s['exit_codes']}, left running: {s.get('left_running') or 'nothing'}; run directory "
                  f"{s['run_dir']}")
     return "\n".join(lines)
