@@ -29,6 +29,7 @@ import pytest
 
 from protocol.zenoh_config import UserPassword, ZenohSettings, open_session, parse_endpoint, policy_violations
 from servo_loop.record import load_record
+from process_support import retry_spoiled
 from security_support import (Procs, env_with, is_loopback_ip, process_sockets, read_config_log, server_argv,
                               servo_argv, write_auth_file, write_servo_config)
 
@@ -121,60 +122,72 @@ def netns_host():
 
 def test_servo_and_dynamics_server_on_two_hosts_with_usrpwd(tmp_path, netns_host):
     h = netns_host
-    users = {"dynamics": "dyn-" + secrets.token_hex(8), "servo": "servo-" + secrets.token_hex(8)}
-    # each "host" has its own file: its own identity, and the dictionary of the users it accepts
-    server_auth = write_auth_file(tmp_path / "server_host", user="dynamics", password=users["dynamics"], users=users)
-    servo_auth = write_auth_file(tmp_path / "servo_host", user="servo", password=users["servo"], users=users)
-    log = tmp_path / "zenoh_sessions.jsonl"
-    env = env_with(**{"SPM_ZENOH_CONFIG_LOG": log})
-    ns = f"spmsec/netns{secrets.token_hex(6)}"
-    procs = Procs(tmp_path)
-    sockets = {"dynamics_server": {}, "servo": {}}
-    try:
-        server = procs.start(["ip", "netns", "exec", h["name"]]
-                             + server_argv(ns, tmp_path / "server", auth_file=server_auth,
-                                           listen=(f"tcp/{h['ns_ip']}:0",), allow_remote=True),
-                             "dynamics_server", env)
-        ready_s = server.wait_event("ready", 120)
-        eps = ready_s["endpoints"]
-        assert len(eps) == 1
-        proto, host, port = parse_endpoint(eps[0])
-        assert (proto, host) == ("tcp", h["ns_ip"]) and port > 0
-        run_dir = write_servo_config(tmp_path / "servo", ns, eps, duration_s=RUN_S, auth_file=servo_auth,
-                                     allow_remote=True)
-        servo = procs.start(servo_argv(run_dir), "servo", env)
-        servo.wait_event("ready", 120)
-        # a wrong password cannot link across the veth either
-        intruder = open_session(ZenohSettings(listen=(), connect=tuple(eps), allow_remote=True,
-                                              auth=UserPassword("servo", "not-" + users["servo"]),
-                                              connect_timeout_ms=500))
-        try:
-            deadline = time.monotonic() + RUN_S + 60
-            while servo.p.poll() is None and time.monotonic() < deadline:
-                for role, pid in (("dynamics_server", server.pid), ("servo", servo.pid)):
-                    try:
-                        for s in process_sockets(pid):
-                            sockets[role][(s["proto"], s["state"], s["local"], s["remote"])] = s
-                    except OSError:
-                        pass
-                assert intruder.info.peers_zid() == []
-                time.sleep(0.05)
-        finally:
-            intruder.close()
-        rc_servo = servo.wait(30)
-        done = servo.wait_event("done", 5)
-        rc_server = server.stop(15)
-    finally:
-        procs.close()
-    assert rc_servo == 0, servo.stderr()
-    assert rc_server == 0, server.stderr()
-    assert done["ran"] is True
+    attempt = [0]
 
-    # snapshots flowed across the two hosts and the servo used them
-    summary = json.loads((tmp_path / "servo" / "servo.json").read_text())
-    stats = json.loads((tmp_path / "server" / "dynamics_server.json").read_text())
-    cols = load_record(tmp_path / "servo")
-    assert stats["states_seen"] > 100 and stats["published"] > 100
+    def once():
+        attempt[0] += 1
+        d = tmp_path / f"attempt{attempt[0]}"
+        d.mkdir()
+        users = {"dynamics": "dyn-" + secrets.token_hex(8), "servo": "servo-" + secrets.token_hex(8)}
+        # each "host" has its own file: its own identity, and the dictionary of the users it accepts
+        server_auth = write_auth_file(d / "server_host", user="dynamics", password=users["dynamics"], users=users)
+        servo_auth = write_auth_file(d / "servo_host", user="servo", password=users["servo"], users=users)
+        log = d / "zenoh_sessions.jsonl"
+        env = env_with(**{"SPM_ZENOH_CONFIG_LOG": log})
+        ns = f"spmsec/netns{secrets.token_hex(6)}"
+        procs = Procs(d)
+        sockets = {"dynamics_server": {}, "servo": {}}
+        try:
+            server = procs.start(["ip", "netns", "exec", h["name"]]
+                                 + server_argv(ns, d / "server", auth_file=server_auth,
+                                               listen=(f"tcp/{h['ns_ip']}:0",), allow_remote=True),
+                                 "dynamics_server", env)
+            ready_s = server.wait_event("ready", 120)
+            eps = ready_s["endpoints"]
+            assert len(eps) == 1
+            proto, host, port = parse_endpoint(eps[0])
+            assert (proto, host) == ("tcp", h["ns_ip"]) and port > 0
+            run_dir = write_servo_config(d / "servo", ns, eps, duration_s=RUN_S, auth_file=servo_auth,
+                                         allow_remote=True)
+            servo = procs.start(servo_argv(run_dir), "servo", env)
+            servo.wait_event("ready", 120)
+            # a wrong password cannot link across the veth either
+            intruder = open_session(ZenohSettings(listen=(), connect=tuple(eps), allow_remote=True,
+                                                  auth=UserPassword("servo", "not-" + users["servo"]),
+                                                  connect_timeout_ms=500))
+            try:
+                deadline = time.monotonic() + RUN_S + 60
+                while servo.p.poll() is None and time.monotonic() < deadline:
+                    for role, pid in (("dynamics_server", server.pid), ("servo", servo.pid)):
+                        try:
+                            for s in process_sockets(pid):
+                                sockets[role][(s["proto"], s["state"], s["local"], s["remote"])] = s
+                        except OSError:
+                            pass
+                    assert intruder.info.peers_zid() == []
+                    time.sleep(0.05)
+            finally:
+                intruder.close()
+            rc_servo = servo.wait(30)
+            done = servo.wait_event("done", 5)
+            rc_server = server.stop(15)
+        finally:
+            procs.close()
+        assert rc_servo == 0, servo.stderr()
+        assert rc_server == 0, server.stderr()
+        assert done["ran"] is True
+
+        # snapshots flowed across the two hosts and the servo used them
+        summary = json.loads((d / "servo" / "servo.json").read_text())
+        stats = json.loads((d / "server" / "dynamics_server.json").read_text())
+        cols = load_record(d / "servo")
+        return (server.pid, servo.pid, log, eps, port, sockets, summary, stats, cols), summary
+
+    # a stop this VM's stalls caused (servo_loop's supervisor, right after a stall) ends the run
+    # early and leaves too few snapshots to check; such a run is repeated (process_support)
+    (server_pid, servo_pid, log, eps, port, sockets, summary, stats, cols) = retry_spoiled(once)
+    assert stats["states_seen"] > 100 and stats["published"] > 100, \
+        (stats, summary["ticks"], summary.get("exit_reason"), summary.get("supervisor"), summary.get("stalls"))
     # several may be accepted in one tick (the ring is drained); the newest of them is the one used
     assert summary["snapshots_used"] > 100 and summary["link"]["accepted"] >= summary["snapshots_used"]
     assert summary["snapshots_used"] <= stats["published"]
@@ -197,7 +210,7 @@ def test_servo_and_dynamics_server_on_two_hosts_with_usrpwd(tmp_path, netns_host
                 or ipaddress.ip_address(ip) in h["net"], s
 
     # the configurations as opened: authentication on, no scouting, remote only where allowed
-    roles = {server.pid: "dynamics_server", servo.pid: "servo"}  # ip netns exec execs python: same pid
+    roles = {server_pid: "dynamics_server", servo_pid: "servo"}  # ip netns exec execs python: same pid
     logged = read_config_log(log)
     entries = {roles.get(e["pid"], f"unexpected pid {e['pid']}"): e for e in logged}
     assert len(logged) == 2 and set(entries) == {"dynamics_server", "servo"}, logged
