@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 
+from experiments import metrics
 from experiments.simulate import RunOptions, simulate
 from process_support import retry_spoiled, server, servo
 from servo_loop.active_dynamics import FALLBACK, FRESH, STALE
@@ -20,6 +21,11 @@ def killed_and_restarted(tmp_path_factory):
     return retry_spoiled(lambda: _kill_and_restart(tmp_path_factory))
 
 
+# The servo's run (s). The new server comes up 4.5 s after the servo is ready plus its own start-up
+# (1-2 s on a loaded machine): with 6 s, a CI run had only the last 0.3 s left to take it up.
+RUN_S = 8.0
+
+
 def _kill_and_restart(tmp_path_factory):
     ns = f"spmtest/loss{os.getpid()}{time.monotonic_ns() % 10 ** 6}"
     run = tmp_path_factory.mktemp("loss") / "run"
@@ -27,7 +33,7 @@ def _kill_and_restart(tmp_path_factory):
     sv = s2 = None
     try:
         ep = s1.event("ready")["endpoints"]
-        sv = servo(run, ns, ep, duration_s=6.0)
+        sv = servo(run, ns, ep, duration_s=RUN_S)
         ready = sv.event("ready")
         time.sleep(3.0)  # the servo starts (warm-up) and runs ~2 s with the server
         kill_ns = time.monotonic_ns()
@@ -69,10 +75,17 @@ def test_fallback_then_the_restarted_server_is_used(killed_and_restarted):
     fb = np.flatnonzero(after & (st == FALLBACK))
     assert fb.size > 100  # ~1.5 s without a server
     # detected by the liveliness token well before the 250 ms age limit
-    assert c["wake_ns"][fb[0]] - kill_ns < 250e6
-    tail = c["t_s"] > c["t_s"][-1] - 0.5
-    assert np.all(np.isin(st[tail], (FRESH, STALE)))  # the new server's snapshots in use again
-    assert c["snap_seq"][tail].min() > c["snap_seq"][fb[0] - 1]  # and they are newer than the dead one's
+    late = (c["wake_ns"] > kill_ns - 50e6) & (c["wake_ns"] < c["wake_ns"][fb[0]] + 1e6) & (c["wake_late_us"] > 5e3)
+    assert c["wake_ns"][fb[0]] - kill_ns < 250e6, \
+        (f"fallback {(c['wake_ns'][fb[0]] - kill_ns) * 1e-6:.0f} ms after the kill, snapshot age then "
+         f"{c['staleness_ms'][fb[0]]:.0f} ms; stalls since (t_s, ms): "
+         f"{list(zip(c['t_s'][late].round(3), (c['wake_late_us'][late] * 1e-3).round(1)))}")
+    # the new server's snapshots in use again (newer than the dead one's), from the first on to the end
+    new = np.flatnonzero(after & (c["snap_seq"] > c["snap_seq"][fb[0] - 1]) & np.isin(st, (FRESH, STALE)))
+    assert new.size > 0
+    back = np.arange(new[0], st.size)
+    assert np.all(np.isin(st[back], (FRESH, STALE)))
+    assert c["t_s"][-1] - c["t_s"][new[0]] > 0.5  # and for long enough to tell
 
 
 def test_platform_stays_in_the_stroke_and_tracking_within_3x_of_a_normal_run(killed_and_restarted):
@@ -81,7 +94,12 @@ def test_platform_stays_in_the_stroke_and_tracking_within_3x_of_a_normal_run(kil
     g = default_params().geometry
     legs = np.column_stack([c[f"l_true{j + 1}"] for j in range(6)])
     assert legs.min() >= g.stroke_min_m and legs.max() <= g.stroke_max_m
-    normal, nc = simulate(RunOptions(duration_s=6.0))
+    normal, nc = simulate(RunOptions(duration_s=RUN_S))
+    # The loss is what is judged here, not this VM's stalls: each holds the force for its length,
+    # and z (0.17 mm RMS in simulation) takes them hardest. Measured over 6 runs: z 0.17-0.62 mm
+    # on the whole run (0.62 with 63 stalls), 0.20-0.28 away from stalls and fallback. So the
+    # ticks within 100 ms after a stall over 5 ms are left out (experiments.metrics).
+    away = metrics.rms_away_from_stalls(c)
+    assert away["fraction_of_ticks"] > 0.2, away
     for ax in ("x", "y", "z"):
-        rms = np.sqrt(np.mean((c[f"pose_true_{ax}"] - c[f"pose_des_{ax}"]) ** 2)) * 1e3
-        assert rms <= 3 * normal["rms_error"][f"{ax}_mm"], ax
+        assert away[f"{ax}_mm"] <= 3 * normal["rms_error"][f"{ax}_mm"], (ax, away)
