@@ -74,12 +74,20 @@ def test_fallback_then_the_restarted_server_is_used(killed_and_restarted):
     st = c["dyn_status"]
     fb = np.flatnonzero(after & (st == FALLBACK))
     assert fb.size > 100  # ~1.5 s without a server
-    # detected by the liveliness token well before the 250 ms age limit
+    # detected by the liveliness token well before the 250 ms age limit. The servo cannot know of
+    # the death before the dead server's last snapshot reached it: on a loaded machine zenoh's
+    # threads may deliver buffered ones (and the token's end) late, so the clock starts at the
+    # later of the kill and that last delivery.
+    got = np.flatnonzero((c["snap_new"] > 0) & (np.arange(st.size) < fb[0]))
+    last_ns = max(kill_ns, c["wake_ns"][got[-1]] if got.size else kill_ns)
     late = (c["wake_ns"] > kill_ns - 50e6) & (c["wake_ns"] < c["wake_ns"][fb[0]] + 1e6) & (c["wake_late_us"] > 5e3)
-    assert c["wake_ns"][fb[0]] - kill_ns < 250e6, \
-        (f"fallback {(c['wake_ns'][fb[0]] - kill_ns) * 1e-6:.0f} ms after the kill, snapshot age then "
-         f"{c['staleness_ms'][fb[0]]:.0f} ms; stalls since (t_s, ms): "
+    assert c["wake_ns"][fb[0]] - last_ns < 250e6, \
+        (f"fallback {(c['wake_ns'][fb[0]] - kill_ns) * 1e-6:.0f} ms after the kill, "
+         f"{(c['wake_ns'][fb[0]] - last_ns) * 1e-6:.0f} ms after the dead server's last delivery; snapshot age "
+         f"then {c['staleness_ms'][fb[0]]:.0f} ms; stalls since (t_s, ms): "
          f"{list(zip(c['t_s'][late].round(3), (c['wake_late_us'][late] * 1e-3).round(1)))}")
+    assert c["wake_ns"][fb[0]] - kill_ns < 1e9  # and within a second of the kill whatever happened
+    assert c["staleness_ms"][fb[0]] < 200.0  # the token did it: the age limit (250 ms) was not reached
     # the new server's snapshots in use again (newer than the dead one's), from the first on to the end
     new = np.flatnonzero(after & (c["snap_seq"] > c["snap_seq"][fb[0] - 1]) & np.isin(st, (FRESH, STALE)))
     assert new.size > 0
@@ -101,5 +109,8 @@ def test_platform_stays_in_the_stroke_and_tracking_within_3x_of_a_normal_run(kil
     # ticks within 100 ms after a stall over 5 ms are left out (experiments.metrics).
     away = metrics.rms_away_from_stalls(c)
     assert away["fraction_of_ticks"] > 0.2, away
+    st = json.loads((run / "servo.json").read_text())["stalls"]
+    why = (f"away from stalls {away}; stalls {st['count']}, longest {st['longest_ms']:.0f} ms, the five "
+           f"longest {sorted(st['list'], key=lambda x: -x[1])[:5]}")
     for ax in ("x", "y", "z"):
-        assert away[f"{ax}_mm"] <= 3 * normal["rms_error"][f"{ax}_mm"], (ax, away)
+        assert away[f"{ax}_mm"] <= 3 * normal["rms_error"][f"{ax}_mm"], (ax, why)
