@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from process_support import Proc, send_control, server, servo
+from process_support import Proc, retry_spoiled, send_control, server, servo
 from servo_loop.record import load_record
 
 HERE = Path(__file__).parent
@@ -98,20 +98,31 @@ def test_sigkill_of_the_servo_leaves_everything_up_to_the_last_flush(tmp_path):
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_to_the_launcher_stops_everything_cleanly(tmp_path, sig):
-    run = tmp_path / "run"
-    p = Proc([sys.executable, "-m", "spm_cli.main", "launch", "--duration", "10", "--json", "--no-plots", "--out",
-              str(run)])
-    try:
-        deadline = time.monotonic() + 120
-        while not (run / "launch.json").exists() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        time.sleep(2.0)
-        pids = json.loads((run / "launch.json").read_text())["pids"]
-        os.kill(p.p.pid, sig)  # to the launcher only, as Ctrl-C in a terminal would
-        out, err = p.p.communicate(timeout=60)
-    finally:
-        p.close()
-    assert p.p.returncode == 130, err.decode()[-1500:]
+    attempt = [0]
+
+    def once():
+        attempt[0] += 1
+        run = tmp_path / f"run{attempt[0]}"
+        p = Proc([sys.executable, "-m", "spm_cli.main", "launch", "--duration", "10", "--json", "--no-plots", "--out",
+                  str(run)])
+        try:
+            deadline = time.monotonic() + 120
+            while not (run / "launch.json").exists() and time.monotonic() < deadline:
+                time.sleep(0.1)
+            time.sleep(2.0)
+            pids = json.loads((run / "launch.json").read_text())["pids"]
+            os.kill(p.p.pid, sig)  # to the launcher only, as Ctrl-C in a terminal would
+            out, err = p.p.communicate(timeout=60)
+        finally:
+            p.close()
+        sj = json.loads((run / "servo.json").read_text()) if (run / "servo.json").exists() else {}
+        return (run, p.p.returncode, out, err, pids), sj
+
+    # a stop this VM's stalls caused can end the run before the signal comes (measured: a stall
+    # at the start, the supervisor's stop at 0.11 s): such a run is repeated (process_support)
+    run, rc, out, err, pids = retry_spoiled(once)
+    sj = json.loads((run / "servo.json").read_text()) if (run / "servo.json").exists() else {}
+    assert rc == 130, (err.decode()[-1500:], {k: sj.get(k) for k in ("exit_reason", "ticks", "supervisor", "stalls")})
     s = json.loads(out)
     assert s["exit_codes"] == {"servo": 0, "dynamics_server": 0}
     assert s["left_running"] == []
