@@ -41,6 +41,7 @@ from protocol.zenoh_config import (TlsSettings, UserPassword, ZenohSettings, bui
                                    security_from_file, with_security)
 from servo_loop.record import load_record
 from spm_model import ParameterError
+from process_support import retry_spoiled
 from security_support import (PY, Procs, Publisher, env_with, forged_snapshot, forged_state, make_pki,
                               read_config_log, server_argv, servo_argv, write_auth_file,
                               write_servo_config)
@@ -226,6 +227,20 @@ def _run_attacked(tmp, auth_file, intruder_settings: dict, insider_settings) -> 
     return ev
 
 
+def _run_attacked_unspoiled(tmp, auth_file, intruder_settings: dict, insider_settings) -> dict:
+    """``_run_attacked``, repeated (each time in a fresh directory) while this VM's stalls spoil the run."""
+    n = [0]
+
+    def once():
+        n[0] += 1
+        d = tmp / f"attempt{n[0]}"
+        d.mkdir()
+        ev = _run_attacked(d, auth_file, intruder_settings, insider_settings)
+        return ev, ev["servo"]
+
+    return retry_spoiled(once)
+
+
 def _check(ev, expect_auth: str):
     assert ev["rc_servo"] == 0, ev["servo_stderr"]
     assert ev["rc_server"] == 0, ev["server_stderr"]
@@ -278,7 +293,7 @@ def test_usrpwd_run_works_and_wrong_credentials_cannot_connect_or_inject(tmp_pat
     intruders = {"wrong-password": intruder(UserPassword("spm", "not-" + users["spm"])),
                  "unknown-user": intruder(UserPassword("mallory", users["spm"])),
                  "no-credentials": intruder(None)}
-    ev = _run_attacked(tmp_path, auth, intruders, intruder(UserPassword("insider", users["insider"])))
+    ev = _run_attacked_unspoiled(tmp_path, auth, intruders, intruder(UserPassword("insider", users["insider"])))
     _check(ev, "usrpwd")
 
 
@@ -296,7 +311,7 @@ def test_tls_run_works_and_wrong_certificates_cannot_connect_or_inject(tmp_path,
     intruders = {"other-ca": tls_intruder(pki["other"]),
                  "no-client-certificate": tls_intruder(TlsSettings(good.root_ca_certificate, mutual=False)),
                  "plain-tcp": plain_tcp}
-    ev = _run_attacked(tmp_path, auth, intruders, tls_intruder(good))
+    ev = _run_attacked_unspoiled(tmp_path, auth, intruders, tls_intruder(good))
     _check(ev, "tls")
 
 
