@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from servo_loop.drive import Status
+from servo_loop.loop import STALL_NS
 
 AXES = (("x_mm", 1e3), ("y_mm", 1e3), ("z_mm", 1e3), ("alpha_deg", 180 / np.pi), ("beta_deg", 180 / np.pi),
         ("gamma_deg", 180 / np.pi))
@@ -132,7 +133,7 @@ def boundary_exits_vs_stalls(cols, s0_mps: float, stall_ms: float = 5.0, window_
             "window_ms": window_ms}
 
 
-STALL_MS = 5.0  # a wake-up later than this is a stall
+STALL_MS = STALL_NS * 1e-6  # a wake-up later than this is a stall (the loop's own threshold)
 AFTER_STALL_S = 0.1  # how long a stall's aftermath lasts (the loop's time constants are ~23 ms)
 
 
@@ -144,11 +145,13 @@ def away_from_stalls(cols, stall_ms: float = STALL_MS, after_s: float = AFTER_ST
     applied to its replay).
     """
     t = cols["t_s"]
-    keep = np.ones(t.size, bool)
-    stalls = t[cols["wake_late_us"] > stall_ms * 1e3] if stall_t_s is None else stall_t_s
-    for ts in stalls:
-        keep &= ~((t >= ts - 0.002) & (t < ts + after_s))
-    return keep
+    stalls = np.sort(t[cols["wake_late_us"] > stall_ms * 1e3] if stall_t_s is None else np.asarray(stall_t_s, float))
+    if stalls.size == 0:
+        return np.ones(t.size, bool)
+    # the windows all have one length, so the one opened last before a tick is the one that ends last
+    lo, hi = stalls - 0.002, stalls + after_s
+    i = np.searchsorted(lo, t, side="right") - 1
+    return ~((i >= 0) & (t < hi[np.maximum(i, 0)]))
 
 
 def rms_away_from_stalls(cols, stall_ms: float = STALL_MS, after_s: float = AFTER_STALL_S) -> dict:

@@ -122,6 +122,9 @@ class NullLink:
         pass
 
 
+STALL_NS = 5_000_000  # a wake-up later than this is a stall (counted, listed, and its aftermath set apart)
+
+
 @dataclass
 class LoopStats:
     ticks: int = 0
@@ -129,7 +132,7 @@ class LoopStats:
     end_late_ns: int = 0  # how late the wake-up was that came after the run's last deadline (0: it ended on a tick)
     overruns: int = 0  # ticks whose work ended after the next deadline
     limited_ticks: int = 0
-    stalls: int = 0  # wake-ups more than 5 ms late
+    stalls: int = 0  # wake-ups more than STALL_NS late
     longest_stall_ms: float = 0.0
     snapshots_used: int = 0
     fallbacks: int = 0
@@ -340,7 +343,7 @@ class ServoLoop:
         self.stats.ticks += 1
         if self.hist is not None:
             self.hist.add(dt * 1e6, late * 1e-3)
-        if late > 5_000_000:
+        if late > STALL_NS:
             self.stats.stalls += 1
             self.stats.longest_stall_ms = max(self.stats.longest_stall_ms, late * 1e-6)
         # ---- record (off the critical path: after the write and the publish)

@@ -34,6 +34,7 @@ from spm_model import ParameterError
 
 from . import record as R
 from .controllers import Controller
+from .loop import STALL_NS
 from .rearm import Rearm, RearmPolicy
 from .rt import RtSettings, apply_rt, effective_spin_us, release_rt
 
@@ -97,8 +98,6 @@ class ServoProcessConfig:
                                                        and 1 <= self.record_every <= 1000):
             raise ParameterError("record_every", self.record_every, "must be an integer 1..1000")
         if self.rearm is not None:
-            from .rearm import RearmPolicy
-
             if not isinstance(self.rearm, dict):
                 raise ParameterError("rearm", self.rearm, "must be an object of RearmPolicy fields or null")
             try:
@@ -164,9 +163,9 @@ STALL_LIST_MAX = 100
 
 
 def _stall_list(cols) -> list:
-    """``[[t_s, late_ms], ...]``: the wake-ups over 5 ms late, in time order (the longest 100 if more)."""
+    """``[[t_s, late_ms], ...]``: the stalls (``loop.STALL_NS``), in time order (the longest 100 if more)."""
     late = cols["wake_late_us"] if cols["t_s"].size else np.zeros(0)
-    i = np.flatnonzero(late > 5_000.0)
+    i = np.flatnonzero(late > STALL_NS * 1e-3)
     if i.size > STALL_LIST_MAX:
         i = np.sort(i[np.argsort(late[i])[-STALL_LIST_MAX:]])
     return [[round(float(cols["t_s"][j]), 6), round(float(late[j]) * 1e-3, 3)] for j in i]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import os
 import selectors
@@ -137,3 +138,15 @@ def retry_spoiled(run_once, attempts: int = 3, max_stall_ms: float = MAX_STALL_M
         seen.append(((sj.get("stalls") or {}).get("longest_ms"), (sj.get("supervisor") or {}).get("reason")))
     pytest.fail(f"{attempts} real-time runs in a row were spoiled by this machine's stalls "
                 f"(longest stall ms, supervisor): {seen}")
+
+
+def retry_spoiled_in(base: Path, run_once_in, attempts: int = 3, max_stall_ms: float = MAX_STALL_MS):
+    """``retry_spoiled`` with each attempt ``run_once_in(d)`` in a fresh directory ``base/attemptN``."""
+    dirs = (Path(base) / f"attempt{i}" for i in itertools.count(1))
+
+    def once():
+        d = next(dirs)
+        d.mkdir(parents=True)
+        return run_once_in(d)
+
+    return retry_spoiled(once, attempts, max_stall_ms)

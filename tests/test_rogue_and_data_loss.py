@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from process_support import Proc, retry_spoiled, send_control, server, servo
+from process_support import Proc, retry_spoiled_in, send_control, server, servo
 from servo_loop.record import load_record
 
 HERE = Path(__file__).parent
@@ -98,11 +98,8 @@ def test_sigkill_of_the_servo_leaves_everything_up_to_the_last_flush(tmp_path):
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_to_the_launcher_stops_everything_cleanly(tmp_path, sig):
-    attempt = [0]
-
-    def once():
-        attempt[0] += 1
-        run = tmp_path / f"run{attempt[0]}"
+    def once(d):
+        run = d / "run"
         p = Proc([sys.executable, "-m", "spm_cli.main", "launch", "--duration", "10", "--json", "--no-plots", "--out",
                   str(run)])
         try:
@@ -116,20 +113,18 @@ def test_a_signal_to_the_launcher_stops_everything_cleanly(tmp_path, sig):
         finally:
             p.close()
         sj = json.loads((run / "servo.json").read_text()) if (run / "servo.json").exists() else {}
-        return (run, p.p.returncode, out, err, pids), sj
+        return (run, p.p.returncode, out, err, pids, sj), sj
 
     # a stop this VM's stalls caused can end the run before the signal comes (measured: a stall
     # at the start, the supervisor's stop at 0.11 s): such a run is repeated (process_support)
-    run, rc, out, err, pids = retry_spoiled(once)
-    sj = json.loads((run / "servo.json").read_text()) if (run / "servo.json").exists() else {}
+    run, rc, out, err, pids, sj = retry_spoiled_in(tmp_path, once)
     assert rc == 130, (err.decode()[-1500:], {k: sj.get(k) for k in ("exit_reason", "ticks", "supervisor", "stalls")})
     s = json.loads(out)
     assert s["exit_codes"] == {"servo": 0, "dynamics_server": 0}
     assert s["left_running"] == []
-    servo_json = json.loads((run / "servo.json").read_text())
-    assert servo_json["drive_state"] == "SWITCH_ON_DISABLED"  # drive disabled, brakes on
+    assert sj["drive_state"] == "SWITCH_ON_DISABLED"  # drive disabled, brakes on
     assert (run / "record.npy").exists()  # the record was closed (written in full)
-    assert servo_json["ticks"] < 9000  # stopped early, not at the planned end
+    assert sj["ticks"] < 9000  # stopped early, not at the planned end
     for pid in pids.values():
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)

@@ -41,7 +41,7 @@ from protocol.zenoh_config import (TlsSettings, UserPassword, ZenohSettings, bui
                                    security_from_file, with_security)
 from servo_loop.record import load_record
 from spm_model import ParameterError
-from process_support import retry_spoiled
+from process_support import retry_spoiled_in
 from security_support import (PY, Procs, Publisher, env_with, forged_snapshot, forged_state, make_pki,
                               read_config_log, server_argv, servo_argv, write_auth_file,
                               write_servo_config)
@@ -229,16 +229,11 @@ def _run_attacked(tmp, auth_file, intruder_settings: dict, insider_settings) -> 
 
 def _run_attacked_unspoiled(tmp, auth_file, intruder_settings: dict, insider_settings) -> dict:
     """``_run_attacked``, repeated (each time in a fresh directory) while this VM's stalls spoil the run."""
-    n = [0]
-
-    def once():
-        n[0] += 1
-        d = tmp / f"attempt{n[0]}"
-        d.mkdir()
+    def once(d):
         ev = _run_attacked(d, auth_file, intruder_settings, insider_settings)
         return ev, ev["servo"]
 
-    return retry_spoiled(once)
+    return retry_spoiled_in(tmp, once)
 
 
 def _check(ev, expect_auth: str):

@@ -29,7 +29,7 @@ import pytest
 
 from protocol.zenoh_config import UserPassword, ZenohSettings, open_session, parse_endpoint, policy_violations
 from servo_loop.record import load_record
-from process_support import retry_spoiled
+from process_support import retry_spoiled_in
 from security_support import (Procs, env_with, is_loopback_ip, process_sockets, read_config_log, server_argv,
                               servo_argv, write_auth_file, write_servo_config)
 
@@ -122,12 +122,8 @@ def netns_host():
 
 def test_servo_and_dynamics_server_on_two_hosts_with_usrpwd(tmp_path, netns_host):
     h = netns_host
-    attempt = [0]
 
-    def once():
-        attempt[0] += 1
-        d = tmp_path / f"attempt{attempt[0]}"
-        d.mkdir()
+    def once(d):
         users = {"dynamics": "dyn-" + secrets.token_hex(8), "servo": "servo-" + secrets.token_hex(8)}
         # each "host" has its own file: its own identity, and the dictionary of the users it accepts
         server_auth = write_auth_file(d / "server_host", user="dynamics", password=users["dynamics"], users=users)
@@ -185,7 +181,7 @@ def test_servo_and_dynamics_server_on_two_hosts_with_usrpwd(tmp_path, netns_host
 
     # a stop this VM's stalls caused (servo_loop's supervisor, right after a stall) ends the run
     # early and leaves too few snapshots to check; such a run is repeated (process_support)
-    (server_pid, servo_pid, log, eps, port, sockets, summary, stats, cols) = retry_spoiled(once)
+    (server_pid, servo_pid, log, eps, port, sockets, summary, stats, cols) = retry_spoiled_in(tmp_path, once)
     assert stats["states_seen"] > 100 and stats["published"] > 100, \
         (stats, summary["ticks"], summary.get("exit_reason"), summary.get("supervisor"), summary.get("stalls"))
     # several may be accepted in one tick (the ring is drained); the newest of them is the one used
