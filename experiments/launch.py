@@ -344,7 +344,10 @@ def summarize_run(run_dir: Path, setup: RunSetup, opts: LaunchOptions, rc_servo,
         "staleness_model": f"measured (server timing {opts.dynamics_timing})",
         "loop": {"period_us": _pct(cols["dt_us"][1:]), "wake_latency_us": _pct(cols["wake_late_us"]),
                  "deadline_misses": servo.get("deadline_misses"), "ticks": int(cols["t_s"].size),
-                 "overruns": servo.get("overruns"), "tick_compute_us": _pct(cols["compute_us"])},
+                 "overruns": servo.get("overruns"), "tick_compute_us": _pct(cols["compute_us"]),
+                 # the drive's own work for the next sample, done while the loop waits (Drive.prepare):
+                 # the simulated drive's plant integration, outside the tick's read -> publish
+                 "drive_prepare_us": _pct(cols["prepare_us"]) if "prepare_us" in cols else None},
         "staleness_ms": _pct(cols["staleness_ms"]),
         "transport_us": {k: v for k, v in _pct(cols["snap_transport_us"][new]).items()},
         "dynamics_compute_us": {k: v for k, v in (server.get("compute_us") or {}).items()},

@@ -467,6 +467,7 @@ def _launch_rows(summary: dict) -> list[list[str]]:
          + (f" of {fmt(loop.get('ticks'), '.0f')} ticks" if _num(loop.get("ticks")) is not None else "")],
         ["overruns", fmt(loop.get("overruns"), ".0f")],
         ["tick compute p50 / p99 / max", _triplet(loop.get("tick_compute_us"), ".1f", "µs")],
+        ["drive prepare (plant, in the wait) p50 / p99 / max", _triplet(loop.get("drive_prepare_us"), ".1f", "µs")],
         ["snapshot transport p50 / p99 / max", _triplet(s.get("transport_us"), ".1f", "µs")],
         ["dynamics compute p50 / p99 / max", _triplet(s.get("dynamics_compute_us"), ".1f", "µs")],
     ]

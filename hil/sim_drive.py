@@ -170,6 +170,23 @@ class SimulatedDrive(Drive):
             self._sm.apply(DriveCommand.DISABLE_VOLTAGE)
         self._brake()
 
+    def prepare(self, sample_ns: int) -> None:
+        """Integrate the plant up to the next sample instant now, while the loop waits for it.
+
+        The command latched by the last write holds until the next write, which follows the
+        next read, so the motion up to ``sample_ns`` is already determined and this is the same
+        integration ``read`` would do then (``read`` adds only the wake-up's lateness). Nothing is
+        done for an instant not ahead of the plant, or before a latched write takes effect (a
+        replayed tick whose write came after the next deadline). A ``command`` given after this
+        and before ``sample_ns`` acts from ``sample_ns``: at most one period later, as a
+        distributed-clock drive applies its controlword at the next sync instant.
+        """
+        if self._t_ns is None or sample_ns <= self._t_ns:
+            return
+        if self._t_switch is not None and sample_ns < self._t_switch:
+            return
+        self._advance_to(sample_ns)
+
     def read(self, now_ns: int, sample: EncoderSample) -> int:
         self._advance_to(now_ns)
         encode_counts(self._lengths, self.metres_per_count, self.encoder_offset_counts, self.encoder_frozen,

@@ -26,6 +26,7 @@ import numpy as np
 
 N_AXES = 6
 ENABLE_TIMEOUT_S = 1.0  # how long a caller waits for OPERATION_ENABLED after ``enable``
+PREPARE_MARGIN_NS = 300_000  # ``prepare`` is called only this long or longer before the deadline it names
 
 
 class DriveState(IntEnum):
@@ -218,6 +219,17 @@ class Drive(ABC):
     @abstractmethod
     def command(self, cmd: DriveCommand, now_ns: int) -> Status:
         """One state-machine command; ``Status.REFUSED`` when not allowed from the current state."""
+
+    def prepare(self, sample_ns: int) -> None:
+        """The loop will next ``read`` at ``sample_ns`` (ns, its next deadline); called while it waits.
+
+        A drive may do the work for that sample ahead of time: a fieldbus drive with distributed
+        clocks latches its inputs at such a sync instant; the simulated drive integrates its plant
+        up to it, so that the tick's ``read`` only covers the wake-up's lateness. The loop calls it
+        at most once per tick, only when the deadline is more than ``PREPARE_MARGIN_NS`` away, and
+        never after a stop was requested. It must return well within that margin and never raise.
+        The default does nothing: a drive that reads its hardware in ``read`` needs nothing else.
+        """
 
     @property
     @abstractmethod

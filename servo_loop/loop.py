@@ -4,7 +4,10 @@ One loop for ``spm simulate`` and the real-time ``spm servo``; only three seams 
 clock (virtual or real), the dynamics link (simulated timing model or zenoh) and the drive
 (simulated or real). Ticks run on absolute deadlines ``t0 + k * period``; a tick that wakes a
 full period late or more skips the missed deadlines (it does not bunch them) and counts
-them. Integrators and filters use the measured elapsed time. Nothing is allocated per tick:
+them. While it waits for a deadline at least ``PREPARE_MARGIN_NS`` away, the loop names it to
+the drive (``Drive.prepare``: the simulated drive integrates its plant up to it there, so the
+tick's read covers only the wake-up's lateness; the record's ``prepare_us`` column shows the cost).
+Integrators and filters use the measured elapsed time. Nothing is allocated per tick:
 the controller, the velocity filter, the active dynamics and the record row are
 preallocated, and every kernel is compiled and warmed in ``warm_up`` before the first tick.
 """
@@ -23,7 +26,7 @@ from spm_model import ParameterError
 from . import record as R
 from .active_dynamics import FALLBACK, INITIAL, NONE, ActiveDynamics
 from .controllers import Controller
-from .drive import ENABLE_TIMEOUT_S, Drive, DriveState, EncoderSample, Status
+from .drive import ENABLE_TIMEOUT_S, PREPARE_MARGIN_NS, Drive, DriveState, EncoderSample, Status
 from .trajectory import LegTrajectory
 from .velocity import DEFAULT_CUTOFF_HZ, VelocityEstimator
 
@@ -185,6 +188,7 @@ class ServoLoop:
         self._prev_sample = None
         self.stop_requested = False
         self.k = 0
+        self.prepare_ns = -1  # time ``drive.prepare`` took before the coming wake-up (-1: not called)
 
     # ---------------------------------------------------------------- start-up and shutdown
     def warm_up(self) -> None:
@@ -259,8 +263,16 @@ class ServoLoop:
         k = 0
         n = self.n_ticks
         clock = self.clock
+        drive = self.drive
+        pc = time.perf_counter_ns
         while k < n and not self.stop_requested:
             deadline = self.t0_ns + k * P
+            if deadline - clock.now_ns() > PREPARE_MARGIN_NS:
+                p0 = pc()
+                drive.prepare(deadline)  # the drive's own work for the coming sample, while the loop waits
+                self.prepare_ns = pc() - p0
+            else:
+                self.prepare_ns = -1
             wake = clock.sleep_until(deadline)
             late = wake - deadline  # the wake-up latency against the deadline the loop slept for
             if late >= P:
@@ -374,6 +386,7 @@ class ServoLoop:
         row[_SNAP_TRANSPORT] = dyn.transport_ns * 1e-3 if new else np.nan
         row[_SNAP_COMPUTE] = dyn.compute_ns * 1e-3 if new else np.nan
         row[_WAKE_NS] = wake
+        row[_PREPARE] = self.prepare_ns * 1e-3 if self.prepare_ns >= 0 else np.nan
         if self.probe is not None:
             self.probe(row)
         self.rec.commit(wake)
@@ -409,3 +422,4 @@ _SNAP_NEW = R.col("snap_new")
 _SNAP_TRANSPORT = R.col("snap_transport_us")
 _SNAP_COMPUTE = R.col("snap_compute_us")
 _WAKE_NS = R.col("wake_ns")
+_PREPARE = R.col("prepare_us")

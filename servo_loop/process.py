@@ -201,6 +201,7 @@ def summarize_servo(loop, link, hist, rt_applied: dict, reason: str, run_dir: Pa
         "wake_latency_us": pct(cols["wake_late_us"]),
         "tick_compute_us": pct(cols["compute_us"]),
         "stage_us": {k: pct(cols[f"{k}_us"]) for k in ("read", "poll", "update", "write", "publish")},
+        "drive_prepare_us": pct(cols["prepare_us"]),  # Drive.prepare, in the wait before each tick
         "staleness_ms": pct(cols["staleness_ms"]),
         "transport_us": pct(cols["snap_transport_us"][new]),
         "histograms": {"period_us": hist.period.summary(), "wake_latency_us": hist.wake.summary()},

@@ -31,7 +31,9 @@ def _columns():
     cols += [f"dist_{c}" for c in ("fx", "fy", "fz", "mx", "my", "mz", "abx", "aby", "abz")]
     cols += ["snap_seq", "snap_state_seq", "staleness_ms", "dyn_status", "drive_state", "drive_status",
              "write_status", "missed_total", "supervisor", "snap_new", "snap_transport_us", "snap_compute_us",
-             "wake_ns"]  # wake_ns: the tick's wake-up on the servo's CLOCK_MONOTONIC (exact below 104 days)
+             "wake_ns", "prepare_us"]
+    # wake_ns: the tick's wake-up on the servo's CLOCK_MONOTONIC (exact below 104 days); prepare_us:
+    # the time ``Drive.prepare`` took in the wait before this tick (NaN if it was not called)
     return cols
 
 

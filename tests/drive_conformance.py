@@ -796,6 +796,27 @@ class DriveConformance:
         assert not dut.read() & Status.STALE_SAMPLE
         assert dut.sample.sample_time_ns > t
 
+    def test_prepare_never_raises_and_the_read_after_it_is_the_reads_own(self, dut):
+        # the loop names its next deadline while it waits (Drive.prepare); the read that follows,
+        # on time or late, is a fresh sample taken at that read, whatever the drive did ahead of it
+        dut.open()
+        dut.enable()
+        age = dut.dut.max_sample_age_ns
+        last = dut.sample.sample_time_ns
+        for k, late in enumerate([0, 0, 1, 0, 3, 0, 2, 0] * 3):  # periods of lateness past the named deadline
+            assert dut.drive.prepare(dut.now + dut.period) is None
+            dut.step(1 + late)
+            rs = dut.read()
+            t = dut.sample.sample_time_ns
+            assert type(rs) is int and not rs & Status.STALE_SAMPLE, f"read {k}: {_bits(rs)}"
+            assert dut.now - age <= t <= dut.now and t > last, f"read {k} at {dut.now}: sample time {t}"
+            last = t
+            dut.write(dut.hold)
+        # an instant already past, or the present one, is no error either
+        assert dut.drive.prepare(dut.now - dut.period) is None
+        assert dut.drive.prepare(dut.now) is None
+        assert not dut.tick(dut.hold)[0] & Status.STALE_SAMPLE
+
     # ------------------------------------------------------------------ robustness of per-tick calls
     def test_per_tick_calls_return_int_and_never_raise(self, dut):
         dut.open()

@@ -330,3 +330,106 @@ def test_unknown_command_value_is_refused_not_raised(sim):
     except ValueError as e:
         raise AssertionError(f"command(99) raised {e!r}") from e
     assert st & Status.REFUSED and sim.drive.state == S.SWITCH_ON_DISABLED
+
+
+# ---- Drive.prepare: the plant integrated ahead to the next deadline, while the loop waits
+def _twin_sims():
+    a, b = Harness(simulated_drive()), Harness(simulated_drive())
+    for h in (a, b):
+        h.open()
+        h.enable()
+    return a, b
+
+
+def _force(h, i):
+    return h.hold + 60.0 * np.sin(np.arange(N_AXES) + 0.05 * i)
+
+
+def test_sim_prepare_then_read_on_time_is_the_read_alone_bit_for_bit():
+    # the command latched by the last write holds until the next one: integrating to the deadline
+    # while waiting is the very integration the read would do then
+    a, b = _twin_sims()
+    try:
+        for i in range(200):
+            b.drive.prepare(b.now + b.period)
+            for h in (a, b):
+                h.tick(_force(h, i))
+            np.testing.assert_array_equal(b.drive.plant.state, a.drive.plant.state)
+            np.testing.assert_array_equal(b.sample.counts, a.sample.counts)
+        assert np.abs(a.drive.plant.pose - a.model.home).max() > 1e-4  # it moved
+    finally:
+        a.close()
+        b.close()
+
+
+def test_sim_prepare_then_a_late_read_integrates_only_the_lateness():
+    # woken 0.2 ms after the prepared deadline every tick: the read adds the lateness, a short
+    # step, and the motion is the plant's to its own accuracy (tests/test_plant.py: one encoder
+    # count, 1e-5 rad) against a 10 us-substep reference, as the unprepared read's is
+    from hil.plant import Plant, PlantConfig
+    from hil.sim_drive import SimulatedDrive
+    from servo_loop.clock import VirtualClock
+
+    a, b = _twin_sims()
+    d = SimulatedDrive(Plant(config=PlantConfig(max_substep_s=1e-5)))
+    ref = Harness(DriveUnderTest(drive=d, clock=VirtualClock(start_ns=5_000_000_000)))
+    ref.open()
+    ref.enable()
+    try:
+        for i in range(100):
+            b.drive.prepare(b.now + b.period)
+            for h in (a, b, ref):
+                h.now += h.period + 200_000
+                h.clock.sleep_until(h.now)
+                h.read()
+                h.write(_force(h, i))
+            assert b.sample.sample_time_ns == a.sample.sample_time_ns == a.now
+        truth = ref.drive.plant.pose
+        assert np.abs(truth - a.model.home).max() > 1e-4  # it moved
+        for h in (a, b):
+            err = h.drive.plant.pose - truth
+            assert np.abs(err[:3]).max() < 2e-6 and np.abs(err[3:]).max() < 1e-5, err
+        np.testing.assert_array_equal(b.drive.true_lengths, b.drive.plant.legs(np.zeros(6)))
+    finally:
+        for h in (a, b, ref):
+            h.close()
+
+
+def test_sim_prepare_does_not_pass_a_latched_write_or_go_back():
+    h = Harness(simulated_drive())
+    try:
+        h.open()
+        h.enable()
+        h.step()
+        h.read()
+        t_plant = h.drive.plant.t_s
+        h.now += 600_000  # a replayed tick that wrote 0.6 ms after its read ...
+        h.write(h.hold + 50.0)
+        h.drive.prepare(h.now - 300_000)  # ... named a deadline before that write: nothing is done
+        assert h.drive.plant.t_s == t_plant
+        h.drive.prepare(h.now - 2 * h.period)  # an instant in the past: nothing either
+        assert h.drive.plant.t_s == t_plant
+        h.drive.prepare(h.now + 400_000)  # the next deadline: integrated to it, the write taking effect
+        assert h.drive.plant.t_s == pytest.approx(t_plant + 1e-3, abs=1e-12)
+        np.testing.assert_allclose(h.drive.plant.u_app, np.round((h.hold + 50.0) / h.drive.dac_step_n)
+                                   * h.drive.dac_step_n, atol=1e-9)
+    finally:
+        h.close()
+
+
+def test_sim_a_command_after_prepare_acts_from_the_prepared_instant():
+    # documented: as a distributed-clock drive applies its controlword at the next sync instant
+    h = Harness(simulated_drive())
+    try:
+        h.open()
+        h.enable()
+        h.run(h.hold + 80.0, 20)  # moving
+        h.drive.prepare(h.now + h.period)
+        t_plant = h.drive.plant.t_s
+        assert not h.drive.disable(h.now + 100_000) & Status.REFUSED
+        assert h.drive.brakes_engaged and np.all(h.drive.plant.twist == 0.0)
+        assert h.drive.plant.t_s == t_plant  # not rolled back, not integrated further
+        h.step()
+        assert not h.read() & Status.STALE_SAMPLE
+    finally:
+        h.close()

@@ -74,3 +74,59 @@ def test_a_stall_past_the_end_misses_only_the_runs_own_deadlines():
     assert c["tick"][-1] < 290
     loop, stats, _ = _run_with_stall(100, 50)
     assert stats.end_late_ns == 0  # ended on a tick
+
+
+def _prepare_calls(setup_kwargs=None, stall=None, stop_at=None, drive_prepare=True):
+    setup = SimulationSetup(RunOptions(duration_s=0.1, staleness="pc:2:3", **(setup_kwargs or {})))
+    clock = VirtualClock()
+    if stall is not None:
+        clock.add_stall(*stall)
+    loop, _ = setup.build(clock=clock)
+    calls = []
+    real = loop.drive.prepare
+
+    def prepare(sample_ns):
+        calls.append((loop.stats.ticks, sample_ns))
+        if drive_prepare:
+            real(sample_ns)
+
+    loop.drive.prepare = prepare
+    if stop_at is not None:
+        def before_tick(lp, k, wake):
+            if k == stop_at:
+                lp.stop_requested = True
+        loop.before_tick = before_tick
+    loop.run()
+    return loop, calls, loop.rec.columns()
+
+
+def test_the_loop_names_each_coming_deadline_to_the_drive_once_while_it_waits():
+    loop, calls, c = _prepare_calls()
+    assert len(calls) == loop.n_ticks == loop.stats.ticks
+    # before tick k (k ticks done) the loop names deadline k, the instant it will read at
+    assert [n for n, _ in calls] == list(range(loop.n_ticks))
+    assert [t for _, t in calls] == [loop.t0_ns + k * loop.period_ns for k in range(loop.n_ticks)]
+    assert np.all(np.isfinite(c["prepare_us"])) and np.all(c["prepare_us"] >= 0)
+
+
+def test_the_simulation_is_the_same_bit_for_bit_with_the_drive_preparing_or_not():
+    _, _, with_ = _prepare_calls()
+    _, calls, without = _prepare_calls(drive_prepare=False)
+    assert calls  # the loop named its deadlines; the drive ignored them
+    timing = {"read_us", "poll_us", "update_us", "write_us", "publish_us", "compute_us", "prepare_us"}
+    for k in with_:
+        if k not in timing:
+            np.testing.assert_array_equal(with_[k], without[k], err_msg=k)
+
+
+def test_no_prepare_inside_the_margin_nor_after_a_stop_request():
+    from servo_loop.drive import PREPARE_MARGIN_NS
+
+    # a stall that ends 0.1 ms before a deadline: the next deadline is then too near to prepare
+    P = 1_000_000
+    loop, calls, c = _prepare_calls(stall=(50 * P, 30 * P + P - PREPARE_MARGIN_NS // 3))
+    k_after = int(np.flatnonzero(np.diff(c["tick"]) > 1)[0]) + 1  # the tick that woke from the stall
+    assert loop.stats.ticks == len(calls) + 1
+    assert np.isnan(c["prepare_us"][k_after + 1]) and np.isfinite(c["prepare_us"][k_after])
+    loop, calls, _ = _prepare_calls(stop_at=40)
+    assert loop.stats.ticks == 41 and len(calls) == 41  # the 41 ticks' own; none before the stop
