@@ -14,7 +14,9 @@ def launch_table(s: dict) -> str:
     lines.append(f"loop: {lp['ticks']} ticks, period us p50 {lp['period_us']['p50']:.1f} p99 {lp['period_us']['p99']:.1f} "
                  f"max {lp['period_us']['max']:.0f}; wake latency us p50 {lp['wake_latency_us']['p50']:.1f} "
                  f"p99 {lp['wake_latency_us']['p99']:.1f} max {lp['wake_latency_us']['max']:.0f}; "
-                 f"deadline misses {lp['deadline_misses']}; tick compute us p50 {lp['tick_compute_us']['p50']:.1f}")
+                 f"deadline misses {lp['deadline_misses']}; tick compute us p50 {lp['tick_compute_us']['p50']:.1f}"
+                 + (f" (plus the drive's prepare in the wait, p50 {lp['drive_prepare_us']['p50']:.1f})"
+                    if (lp.get("drive_prepare_us") or {}).get("p50") is not None else ""))
     st = s.get("stalls") or {}
     tr, dc = s["transport_us"], s["dynamics_compute_us"]
     lines.append(f"snapshot publish->use us p50 {tr['p50']:.0f} p99 {tr['p99']:.0f}; dynamics compute us p50 "
