@@ -395,41 +395,35 @@ def test_sim_prepare_then_a_late_read_integrates_only_the_lateness():
             h.close()
 
 
-def test_sim_prepare_does_not_pass_a_latched_write_or_go_back():
-    h = Harness(simulated_drive())
-    try:
-        h.open()
-        h.enable()
-        h.step()
-        h.read()
-        t_plant = h.drive.plant.t_s
-        h.now += 600_000  # a replayed tick that wrote 0.6 ms after its read ...
-        h.write(h.hold + 50.0)
-        h.drive.prepare(h.now - 300_000)  # ... named a deadline before that write: nothing is done
-        assert h.drive.plant.t_s == t_plant
-        h.drive.prepare(h.now - 2 * h.period)  # an instant in the past: nothing either
-        assert h.drive.plant.t_s == t_plant
-        h.drive.prepare(h.now + 400_000)  # the next deadline: integrated to it, the write taking effect
-        assert h.drive.plant.t_s == pytest.approx(t_plant + 1e-3, abs=1e-12)
-        np.testing.assert_allclose(h.drive.plant.u_app, np.round((h.hold + 50.0) / h.drive.dac_step_n)
-                                   * h.drive.dac_step_n, atol=1e-9)
-    finally:
-        h.close()
+def test_sim_prepare_does_not_pass_a_latched_write_or_go_back(sim):
+    h = sim
+    h.open()
+    h.enable()
+    h.step()
+    h.read()
+    t_plant = h.drive.plant.t_s
+    h.now += 600_000  # a replayed tick that wrote 0.6 ms after its read ...
+    h.write(h.hold + 50.0)
+    h.drive.prepare(h.now - 300_000)  # ... named a deadline before that write: nothing is done
+    assert h.drive.plant.t_s == t_plant
+    h.drive.prepare(h.now - 2 * h.period)  # an instant in the past: nothing either
+    assert h.drive.plant.t_s == t_plant
+    h.drive.prepare(h.now + 400_000)  # the next deadline: integrated to it, the write taking effect
+    assert h.drive.plant.t_s == pytest.approx(t_plant + 1e-3, abs=1e-12)
+    step = h.drive.dac_step_n
+    np.testing.assert_allclose(h.drive.plant.u_app, np.round((h.hold + 50.0) / step) * step, atol=1e-9)
 
 
-def test_sim_a_command_after_prepare_acts_from_the_prepared_instant():
+def test_sim_a_command_after_prepare_acts_from_the_prepared_instant(sim):
     # documented: as a distributed-clock drive applies its controlword at the next sync instant
-    h = Harness(simulated_drive())
-    try:
-        h.open()
-        h.enable()
-        h.run(h.hold + 80.0, 20)  # moving
-        h.drive.prepare(h.now + h.period)
-        t_plant = h.drive.plant.t_s
-        assert not h.drive.disable(h.now + 100_000) & Status.REFUSED
-        assert h.drive.brakes_engaged and np.all(h.drive.plant.twist == 0.0)
-        assert h.drive.plant.t_s == t_plant  # not rolled back, not integrated further
-        h.step()
-        assert not h.read() & Status.STALE_SAMPLE
-    finally:
-        h.close()
+    h = sim
+    h.open()
+    h.enable()
+    h.run(h.hold + 80.0, 20)  # moving
+    h.drive.prepare(h.now + h.period)
+    t_plant = h.drive.plant.t_s
+    assert not h.drive.disable(h.now + 100_000) & Status.REFUSED
+    assert h.drive.brakes_engaged and np.all(h.drive.plant.twist == 0.0)
+    assert h.drive.plant.t_s == t_plant  # not rolled back, not integrated further
+    h.step()
+    assert not h.read() & Status.STALE_SAMPLE
