@@ -356,6 +356,9 @@ def summarize_run(run_dir: Path, setup: RunSetup, opts: LaunchOptions, rc_servo,
         "stalls": {k: v for k, v in servo["stalls"].items() if k in ("count", "longest_ms")}
         if servo.get("stalls") else None,
         "reentries": servo.get("reentries"),  # smooth re-entries after stalls (servo_loop.controllers)
+        # a supervisor stop that came soon after a stall of this machine (a stall holds the last force)
+        "supervisor_stop_after_stall": metrics.stall_before_stop(servo.get("supervisor"),
+                                                                 (servo.get("stalls") or {}).get("list")),
         "boundary_exits": metrics.boundary_exits_vs_stalls(cols, setup.controller_cfg.smc.s0_mps),
         "rms_error_away_from_stalls": metrics.rms_away_from_stalls(cols),
         "snapshots": {"published": server.get("published"), "used": int(new.sum()),

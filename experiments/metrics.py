@@ -154,6 +154,33 @@ def away_from_stalls(cols, stall_ms: float = STALL_MS, after_s: float = AFTER_ST
     return ~((i >= 0) & (t < hi[np.maximum(i, 0)]))
 
 
+#: Supervisor stops that a stall of the machine can cause by itself: a stall holds the last force
+#: for its whole length, so the platform drifts (into a soft limit, past the speed limit, away from
+#: the command, or into a saturated recovery). A drive fault or consecutive misses are their own case.
+STALL_CAUSED_STOPS = ("force saturation", "leg speed", "leg soft limit", "tracking error")
+STOP_STALL_MS = 20.0  # a stall this long or longer can cause such a stop ...
+STOP_AFTER_STALL_S = 0.5  # ... if the stop comes within this long after it (the drift and the braking)
+
+
+def stall_before_stop(supervisor: dict | None, stalls: list) -> dict | None:
+    """The stall a supervisor stop came soon after, if the stop is one a stall can cause.
+
+    ``supervisor``: the servo's ``supervisor`` summary (``reason``, ``t_s``); ``stalls``: its
+    ``stalls.list``, ``[[t_s, late_ms], ...]`` (``t_s``: the wake-up that ended the stall). Returns ``{"t_s", "ms", "stop_after_ms"}`` for the
+    latest stall of at least ``STOP_STALL_MS`` that the stop came within ``STOP_AFTER_STALL_S``
+    after, or None (no stop, another reason, or no such stall: the controller's own doing).
+    """
+    sup = supervisor or {}
+    t_stop = sup.get("t_s")
+    if sup.get("reason") not in STALL_CAUSED_STOPS or t_stop is None:
+        return None
+    near = [(t, ms) for t, ms in stalls or [] if ms >= STOP_STALL_MS and t <= t_stop <= t + STOP_AFTER_STALL_S]
+    if not near:
+        return None
+    t, ms = max(near)
+    return {"t_s": float(t), "ms": float(ms), "stop_after_ms": float((t_stop - t) * 1e3)}
+
+
 def rms_away_from_stalls(cols, stall_ms: float = STALL_MS, after_s: float = AFTER_STALL_S) -> dict:
     """RMS pose errors (mm, deg) over the ticks away from stalls, and the share of ticks that is.
 

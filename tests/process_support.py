@@ -13,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+from experiments import metrics
 from servo_loop.process import ServoProcessConfig
 from servo_loop.run_setup import RunConfig
 
@@ -105,15 +106,10 @@ def send_control(endpoints, namespace: str, run_id: int, command: str, reason: s
 MAX_STALL_MS = 100.0  # a longer stall can make the supervisor stop the run (the platform drifted)
 
 
-# A stop for one of these reasons within AFTER_STALL_S of a stall of STOP_STALL_MS or more was the
-# stall's doing: a 55 ms stall at the paper run's start, while the first commands are at the peak
+# A stop that experiments.metrics.stall_before_stop puts after a stall (one of STALL_CAUSED_STOPS
+# within STOP_AFTER_STALL_S of a stall of STOP_STALL_MS or more) was the stall's doing: a 55 ms stall at the paper run's start, while the first commands are at the peak
 # force (the trajectory starts 2.6 mm above home), flung leg 2 by 11 mm and the saturated braking
 # that followed tripped the 50 ms saturation rule 54 ms later (measured, 2026-12-12).
-STALL_CAUSED = ("force saturation", "leg speed", "leg soft limit", "tracking error")
-STOP_STALL_MS = 20.0
-AFTER_STALL_S = 0.5
-
-
 def stall_spoiled(servo_json: dict, max_stall_ms: float = MAX_STALL_MS) -> bool:
     """A real-time run this shared VM spoiled: a stall beyond ``max_stall_ms``, or a stop it caused."""
     st = servo_json.get("stalls") or {}
@@ -121,9 +117,7 @@ def stall_spoiled(servo_json: dict, max_stall_ms: float = MAX_STALL_MS) -> bool:
     reason = sup.get("reason", "ok")
     if (st.get("longest_ms") or 0.0) > max_stall_ms or reason in ("consecutive deadline misses", "drive fault"):
         return True
-    if reason in STALL_CAUSED and sup.get("t_s") is not None:
-        return any(ms >= STOP_STALL_MS and t <= sup["t_s"] <= t + AFTER_STALL_S for t, ms in st.get("list") or [])
-    return False
+    return metrics.stall_before_stop(sup, st.get("list")) is not None
 
 
 def retry_spoiled(run_once, attempts: int = 3, max_stall_ms: float = MAX_STALL_MS):

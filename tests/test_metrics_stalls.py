@@ -39,3 +39,37 @@ def test_another_runs_stalls_can_be_applied():
     c, _ = _cols(late_ms=0.0)
     keep = metrics.away_from_stalls(c, stall_t_s=np.array([0.4]))
     assert not keep[400:500].any() and keep[:398].all() and keep[500:].all()
+
+
+def test_a_stop_soon_after_a_long_enough_stall_is_put_down_to_it():
+    stalls = [[1.0, 8.0], [2.0, 45.0], [2.3, 21.0], [6.0, 70.0]]
+    soft = {"reason": "leg soft limit", "t_s": 2.4, "leg": 4, "value": 0.80003}
+    # the latest stall of 20 ms or more that the stop came within 0.5 s after
+    assert metrics.stall_before_stop(soft, stalls) == pytest.approx({"t_s": 2.3, "ms": 21.0, "stop_after_ms": 100.0})
+    # a short stall alone does not count, nor one more than 0.5 s before, nor one after the stop
+    assert metrics.stall_before_stop({**soft, "t_s": 1.1}, stalls) is None
+    assert metrics.stall_before_stop({**soft, "t_s": 2.9}, stalls) is None
+    assert metrics.stall_before_stop({**soft, "t_s": 5.99}, stalls) is None
+    # only the stops a stall can cause by itself; no stop, no stall
+    for reason in ("ok", "drive fault", "consecutive deadline misses", "snapshot age", "encoder jump"):
+        assert metrics.stall_before_stop({**soft, "reason": reason}, stalls) is None
+    for reason in metrics.STALL_CAUSED_STOPS:
+        assert metrics.stall_before_stop({**soft, "reason": reason}, stalls) is not None
+    assert metrics.stall_before_stop(None, stalls) is None
+    assert metrics.stall_before_stop(soft, []) is None and metrics.stall_before_stop(soft, None) is None
+
+
+def test_the_human_summary_says_which_stall_preceded_a_stop():
+    from spm_cli.commands.sim_cmd import summary_table
+
+    c, _ = _cols()
+    s = metrics.summarize(c, "enhanced", 0.06, 1e-3, None)
+    s["staleness_ms"] = {"p50": 4.0, "p99": 6.0, "max": 6.0}
+    s["supervisor_stop_s"] = 0.45
+    s["supervisor"] = {"reason": "leg soft limit", "t_s": 0.45, "leg": 4, "value": 0.80003}
+    s["supervisor_stop_after_stall"] = metrics.stall_before_stop(s["supervisor"], [[0.4, 30.0]])
+    text = summary_table(s)
+    assert "STOPPED by the supervisor at t = 0.450 s: leg soft limit (leg 4, length 0.80003 m)" in text
+    assert "50 ms after a 30 ms stall of this machine (it ended at t = 0.400 s)" in text
+    s["supervisor_stop_after_stall"] = None
+    assert "stall of this machine" not in summary_table(s)

@@ -5,6 +5,11 @@ from __future__ import annotations
 from ..run_args import add_run_options, run_fields
 
 
+# what the supervisor's breach value is, by reason (servo_loop.supervisor)
+_BREACH_VALUE = {"leg soft limit": ("length", " m"), "leg speed": ("rate", " m/s"), "tracking error": ("error", " m"),
+                 "encoder jump": ("step", " m")}
+
+
 def summary_table(s: dict) -> str:
     """Human-readable summary of a run."""
     lines = [f"controller {s['controller']}, trajectory {s.get('trajectory')}, disturbance {s.get('disturbance')}, "
@@ -25,8 +30,17 @@ def summary_table(s: dict) -> str:
     elif d:
         lines.append("disturbance estimate: not computed (it is judged from t >= 2 s; this run is shorter)")
     if s.get("supervisor_stop_s") is not None:
-        lines.append(f"STOPPED by the supervisor at t = {s['supervisor_stop_s']:.3f} s: "
-                     f"{(s.get('supervisor') or {}).get('reason')} (figures above cover the run until then)")
+        sup = s.get("supervisor") or {}
+        what = sup.get("reason")
+        if sup.get("leg") is not None and sup.get("value") is not None:
+            name, unit = _BREACH_VALUE.get(what, ("value", ""))
+            what += f" (leg {sup['leg']}, {name} {sup['value']:.6g}{unit})"
+        lines.append(f"STOPPED by the supervisor at t = {s['supervisor_stop_s']:.3f} s: {what} "
+                     f"(figures above cover the run until then)")
+        st = s.get("supervisor_stop_after_stall")
+        if st:
+            lines.append(f"  {st['stop_after_ms']:.0f} ms after a {st['ms']:.0f} ms stall of this machine (it ended at "
+                         f"t = {st['t_s']:.3f} s): a stall holds the last force for its whole length")
     st = s["staleness_ms"]
     lines.append(f"staleness ms: p50 {st['p50']:.2f}  p99 {st['p99']:.2f}  max {st['max']:.2f}")
     if s.get("wall_s") is not None and s.get("realtime_factor") is not None:
