@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from servo_loop.drive import Status
+from hil.plant import PlantConfig
+from servo_loop.drive import FaultCode, Status
+from servo_loop.supervisor import SupervisorLimits
 from servo_loop.loop import STALL_NS
 
 AXES = (("x_mm", 1e3), ("y_mm", 1e3), ("z_mm", 1e3), ("alpha_deg", 180 / np.pi), ("beta_deg", 180 / np.pi),
@@ -158,6 +160,11 @@ def away_from_stalls(cols, stall_ms: float = STALL_MS, after_s: float = AFTER_ST
 #: for its whole length, so the platform drifts (into a soft limit, past the speed limit, away from
 #: the command, or into a saturated recovery). A drive fault or consecutive misses are their own case.
 STALL_CAUSED_STOPS = ("force saturation", "leg speed", "leg soft limit", "tracking error")
+#: Stops that a stall makes by itself, with the least stall that can: more than 150 missed ticks
+#: in one wake-up (``SupervisorLimits.max_consecutive_misses``), and a drive fault of the drive's
+#: command watchdog (``FaultCode.COMMUNICATION``; the simulated drive's trips after 250 ms).
+STALL_MADE_STOPS = {"consecutive deadline misses": float(SupervisorLimits().max_consecutive_misses),  # at 1 ms
+                    "drive fault": PlantConfig().watchdog_s * 1e3}
 STOP_STALL_MS = 20.0  # a stall this long or longer can cause such a stop ...
 STOP_AFTER_STALL_S = 0.5  # ... if the stop comes within this long after it (the drift and the braking)
 
@@ -166,19 +173,37 @@ def stall_before_stop(supervisor: dict | None, stalls: list) -> dict | None:
     """The stall a supervisor stop came soon after, if the stop is one a stall can cause.
 
     ``supervisor``: the servo's ``supervisor`` summary (``reason``, ``t_s``); ``stalls``: its
-    ``stalls.list``, ``[[t_s, late_ms], ...]`` (``t_s``: the wake-up that ended the stall). Returns ``{"t_s", "ms", "stop_after_ms"}`` for the
+    ``stalls.list``, ``[[t_s, late_ms], ...]`` (``t_s``: the wake-up that ended the stall). Returns
+    ``{"t_s", "ms", "stop_after_ms", "why"}`` (``why``: how such a stall stops a run) for the
     latest stall of at least ``STOP_STALL_MS`` that the stop came within ``STOP_AFTER_STALL_S``
-    after, or None (no stop, another reason, or no such stall: the controller's own doing).
+    after, or None (no stop, another reason, or no such stall: the controller's own doing). For
+    the stops a stall makes by itself (``STALL_MADE_STOPS``) the stall must be at least as long as
+    it takes, and a drive fault counts only if it is the watchdog's.
     """
     sup = supervisor or {}
     t_stop = sup.get("t_s")
-    if sup.get("reason") not in STALL_CAUSED_STOPS or t_stop is None:
+    reason = sup.get("reason")
+    if t_stop is None:
         return None
-    near = [(t, ms) for t, ms in stalls or [] if ms >= STOP_STALL_MS and t <= t_stop <= t + STOP_AFTER_STALL_S]
+    min_ms = STOP_STALL_MS
+    if reason in STALL_MADE_STOPS:  # the stall itself: too many missed ticks, or the drive's watchdog
+        if reason == "drive fault" and sup.get("value") != FaultCode.COMMUNICATION:
+            return None
+        min_ms = STALL_MADE_STOPS[reason]
+    elif reason not in STALL_CAUSED_STOPS:
+        return None
+    # (the list's times are rounded to the microsecond: a stop at the stall's own wake-up may read earlier)
+    near = [(t, ms) for t, ms in stalls or [] if ms >= min_ms and t - 1e-6 <= t_stop <= t + STOP_AFTER_STALL_S]
     if not near:
         return None
     t, ms = max(near)
-    return {"t_s": float(t), "ms": float(ms), "stop_after_ms": float((t_stop - t) * 1e3)}
+    if reason == "drive fault":
+        why = f"the drive's watchdog faults after {STALL_MADE_STOPS[reason]:g} ms without a command"
+    elif reason in STALL_MADE_STOPS:
+        why = f"the supervisor stops after more than {STALL_MADE_STOPS[reason]:g} ticks missed in one wake-up"
+    else:
+        why = "a stall holds the last force for its whole length"
+    return {"t_s": float(t), "ms": float(ms), "stop_after_ms": float(max(t_stop - t, 0.0) * 1e3), "why": why}
 
 
 def rms_away_from_stalls(cols, stall_ms: float = STALL_MS, after_s: float = AFTER_STALL_S) -> dict:

@@ -45,7 +45,10 @@ def test_a_stop_soon_after_a_long_enough_stall_is_put_down_to_it():
     stalls = [[1.0, 8.0], [2.0, 45.0], [2.3, 21.0], [6.0, 70.0]]
     soft = {"reason": "leg soft limit", "t_s": 2.4, "leg": 4, "value": 0.80003}
     # the latest stall of 20 ms or more that the stop came within 0.5 s after
-    assert metrics.stall_before_stop(soft, stalls) == pytest.approx({"t_s": 2.3, "ms": 21.0, "stop_after_ms": 100.0})
+    st = metrics.stall_before_stop(soft, stalls)
+    assert {k: st[k] for k in ("t_s", "ms", "stop_after_ms")} == pytest.approx(
+        {"t_s": 2.3, "ms": 21.0, "stop_after_ms": 100.0})
+    assert st["why"] == "a stall holds the last force for its whole length"
     # a short stall alone does not count, nor one more than 0.5 s before, nor one after the stop
     assert metrics.stall_before_stop({**soft, "t_s": 1.1}, stalls) is None
     assert metrics.stall_before_stop({**soft, "t_s": 2.9}, stalls) is None

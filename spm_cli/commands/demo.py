@@ -3,6 +3,13 @@
 from __future__ import annotations
 
 
+def spoiled_by_a_stall(summary: dict) -> dict | None:
+    """The stall that made the supervisor stop this launch (``supervisor_stop_after_stall``), or None."""
+    if summary.get("supervisor_stop_s") is None:
+        return None
+    return summary.get("supervisor_stop_after_stall") or None
+
+
 class Demo:
     name = "demo"
     help = "run the main job (what make demo runs): spm launch of the paper's experiment, human-readable summary"
@@ -12,21 +19,41 @@ class Demo:
 
         p.add_argument("--duration", type=_number("--duration", 0, 86400, "s", lo_open=True), default=10.0,
                        help="run length in seconds (default 10)")
+        p.add_argument("--attempts", type=_number("--attempts", 1, 10, "", integer=True), default=3,
+                       help="runs at most, while a stall of this machine makes the supervisor stop the platform "
+                            "(each such run is reported and its run directory kept; default 3, 1: never repeat)")
 
-    def run(self, args):
-        from experiments.launch import LaunchOptions, launch
+    def run(self, args, launch=None):
+        from experiments.launch import LaunchOptions
         from servo_loop.run_setup import RunSetup
 
         from .system_cmds import launch_table
 
+        if launch is None:
+            from experiments.launch import launch
         opts = LaunchOptions(duration_s=float(args.duration))
         RunSetup(opts)  # the trajectory over the run, validated before anything is printed or started
         print("spm demo: the paper's experiment (trajectory 21, disturbance 22.a, enhanced SMC, 64 kg) on the "
               "two-process system: a 1 ms servo and a 2-3 ms dynamics server over zenoh.\n", flush=True)
-        summary = launch(opts)
+        attempts = int(args.attempts)
+        for i in range(1, attempts + 1):
+            summary = launch(opts)
+            st = spoiled_by_a_stall(summary)
+            if st is None or i == attempts or not self._clean_exit(summary):
+                break
+            sup = summary.get("supervisor") or {}
+            print(f"run {i} of at most {attempts}: the supervisor stopped the platform at t = "
+                  f"{summary['supervisor_stop_s']:.3f} s ({sup.get('reason')}), {st['stop_after_ms']:.0f} ms after a "
+                  f"{st['ms']:.0f} ms stall of this machine: {st['why']}. Its run directory is kept "
+                  f"({summary.get('run_dir')}); running the experiment again.\n", flush=True)
+        if i > 1:
+            print(f"(run {i}: the runs before it were stopped after stalls of this machine, see above)")
         print(launch_table(summary))
-        ok = summary.get("exit_codes") == {"servo": 0, "dynamics_server": 0} and not summary.get("left_running")
-        return 0 if ok else 1
+        return 0 if self._clean_exit(summary) else 1
+
+    @staticmethod
+    def _clean_exit(summary: dict) -> bool:
+        return summary.get("exit_codes") == {"servo": 0, "dynamics_server": 0} and not summary.get("left_running")
 
 
 COMMANDS = [Demo()]

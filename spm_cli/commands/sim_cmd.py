@@ -40,7 +40,7 @@ def summary_table(s: dict) -> str:
         st = s.get("supervisor_stop_after_stall")
         if st:
             lines.append(f"  {st['stop_after_ms']:.0f} ms after a {st['ms']:.0f} ms stall of this machine (it ended at "
-                         f"t = {st['t_s']:.3f} s): a stall holds the last force for its whole length")
+                         f"t = {st['t_s']:.3f} s): {st.get('why', 'a stall holds the last force for its whole length')}")
     st = s["staleness_ms"]
     lines.append(f"staleness ms: p50 {st['p50']:.2f}  p99 {st['p99']:.2f}  max {st['max']:.2f}")
     if s.get("wall_s") is not None and s.get("realtime_factor") is not None:
