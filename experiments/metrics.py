@@ -174,9 +174,11 @@ def stall_before_stop(supervisor: dict | None, stalls: list) -> dict | None:
 
     ``supervisor``: the servo's ``supervisor`` summary (``reason``, ``t_s``); ``stalls``: its
     ``stalls.list``, ``[[t_s, late_ms], ...]`` (``t_s``: the wake-up that ended the stall). Returns
-    ``{"t_s", "ms", "stop_after_ms", "why"}`` (``why``: how such a stall stops a run) for the
-    latest stall of at least ``STOP_STALL_MS`` that the stop came within ``STOP_AFTER_STALL_S``
-    after, or None (no stop, another reason, or no such stall: the controller's own doing). For
+    ``{"t_s", "ms", "stop_after_ms", "stalled_ms", "stalls", "why"}`` for the longest stall of at
+    least ``STOP_STALL_MS`` that the stop came within ``STOP_AFTER_STALL_S`` after, with the
+    summed length and the count of all the listed stalls in that window before the stop (a
+    burst: each holds the force) and how such a stall stops a run; or None (no stop, another
+    reason, or no such stall: the controller's own doing). For
     the stops a stall makes by itself (``STALL_MADE_STOPS``) the stall must be at least as long as
     it takes, and a drive fault counts only if it is the watchdog's.
     """
@@ -193,17 +195,19 @@ def stall_before_stop(supervisor: dict | None, stalls: list) -> dict | None:
     elif reason not in STALL_CAUSED_STOPS:
         return None
     # (the list's times are rounded to the microsecond: a stop at the stall's own wake-up may read earlier)
-    near = [(t, ms) for t, ms in stalls or [] if ms >= min_ms and t - 1e-6 <= t_stop <= t + STOP_AFTER_STALL_S]
+    window = [(t, ms) for t, ms in stalls or [] if t - 1e-6 <= t_stop <= t + STOP_AFTER_STALL_S]
+    near = [(ms, t) for t, ms in window if ms >= min_ms]
     if not near:
         return None
-    t, ms = max(near)
+    ms, t = max(near)
     if reason == "drive fault":
         why = f"the drive's watchdog faults after {STALL_MADE_STOPS[reason]:g} ms without a command"
     elif reason in STALL_MADE_STOPS:
         why = f"the supervisor stops after more than {STALL_MADE_STOPS[reason]:g} ticks missed in one wake-up"
     else:
         why = "a stall holds the last force for its whole length"
-    return {"t_s": float(t), "ms": float(ms), "stop_after_ms": float(max(t_stop - t, 0.0) * 1e3), "why": why}
+    return {"t_s": float(t), "ms": float(ms), "stop_after_ms": float(max(t_stop - t, 0.0) * 1e3),
+            "stalled_ms": float(sum(m for _, m in window)), "stalls": len(window), "why": why}
 
 
 def rms_away_from_stalls(cols, stall_ms: float = STALL_MS, after_s: float = AFTER_STALL_S) -> dict:

@@ -41,6 +41,14 @@ def test_a_run_stopped_right_after_a_stall_is_repeated_and_reported(monkeypatch,
     assert out.rstrip().endswith("TABLE runs/launch-2") and "(run 2: the runs before it" in out
 
 
+def test_a_burst_of_stalls_is_named_by_its_longest_and_its_sum(monkeypatch, capsys):
+    spoiled = _summary(1, stop_s=7.774, reason="tracking error",
+                       stalls=[[7.377439, 9.4], [7.606675, 39.7], [7.747766, 78.8], [7.773223, 25.2]])
+    _demo([spoiled, _summary(2)], monkeypatch=monkeypatch)
+    assert ("(tracking error), 26 ms after a 79 ms stall of this machine (153 ms of stalls in the 0.5 s before): "
+            "a stall holds") in capsys.readouterr().out
+
+
 def test_a_stop_of_the_controllers_own_is_not_repeated(monkeypatch, capsys):
     # no stall before it: the supervisor stopped a run the machine did not spoil; that is the result
     rc, n = _demo([_summary(1, stop_s=3.9, stalls=[[1.0, 80.0], [3.7, 6.0]]), _summary(2)], monkeypatch=monkeypatch)

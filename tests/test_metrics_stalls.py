@@ -44,10 +44,11 @@ def test_another_runs_stalls_can_be_applied():
 def test_a_stop_soon_after_a_long_enough_stall_is_put_down_to_it():
     stalls = [[1.0, 8.0], [2.0, 45.0], [2.3, 21.0], [6.0, 70.0]]
     soft = {"reason": "leg soft limit", "t_s": 2.4, "leg": 4, "value": 0.80003}
-    # the latest stall of 20 ms or more that the stop came within 0.5 s after
+    # the longest stall of 20 ms or more that the stop came within 0.5 s after, and the burst
     st = metrics.stall_before_stop(soft, stalls)
-    assert {k: st[k] for k in ("t_s", "ms", "stop_after_ms")} == pytest.approx(
-        {"t_s": 2.3, "ms": 21.0, "stop_after_ms": 100.0})
+    assert {k: st[k] for k in ("t_s", "ms", "stop_after_ms", "stalled_ms", "stalls")} == pytest.approx(
+        {"t_s": 2.0, "ms": 45.0, "stop_after_ms": 400.0, "stalled_ms": 66.0, "stalls": 2})
+    assert metrics.stall_before_stop({**soft, "t_s": 2.6}, stalls)["ms"] == 21.0  # the 45 ms one is 0.6 s back
     assert st["why"] == "a stall holds the last force for its whole length"
     # a short stall alone does not count, nor one more than 0.5 s before, nor one after the stop
     assert metrics.stall_before_stop({**soft, "t_s": 1.1}, stalls) is None
@@ -73,6 +74,9 @@ def test_the_human_summary_says_which_stall_preceded_a_stop():
     s["supervisor_stop_after_stall"] = metrics.stall_before_stop(s["supervisor"], [[0.4, 30.0]])
     text = summary_table(s)
     assert "STOPPED by the supervisor at t = 0.450 s: leg soft limit (leg 4, length 0.80003 m)" in text
-    assert "50 ms after a 30 ms stall of this machine (it ended at t = 0.400 s)" in text
+    assert "50 ms after a 30 ms stall of this machine (it ended at t = 0.400 s): a stall holds" in text
+    s["supervisor_stop_after_stall"] = metrics.stall_before_stop(s["supervisor"], [[0.1, 6.0], [0.4, 30.0]])
+    assert ("50 ms after a 30 ms stall of this machine (it ended at t = 0.400 s; 36 ms of stalls in the 500 ms "
+            "before the stop)") in summary_table(s)
     s["supervisor_stop_after_stall"] = None
     assert "stall of this machine" not in summary_table(s)

@@ -44,7 +44,9 @@ class Demo:
             sup = summary.get("supervisor") or {}
             print(f"run {i} of at most {attempts}: the supervisor stopped the platform at t = "
                   f"{summary['supervisor_stop_s']:.3f} s ({sup.get('reason')}), {st['stop_after_ms']:.0f} ms after a "
-                  f"{st['ms']:.0f} ms stall of this machine: {st['why']}. Its run directory is kept "
+                  f"{st['ms']:.0f} ms stall of this machine"
+                  + (f" ({st['stalled_ms']:.0f} ms of stalls in the 0.5 s before)" if st.get("stalls", 1) > 1 else "")
+                  + f": {st['why']}. Its run directory is kept "
                   f"({summary.get('run_dir')}); running the experiment again.\n", flush=True)
         if i > 1:
             print(f"(run {i}: the runs before it were stopped after stalls of this machine, see above)")

@@ -39,8 +39,12 @@ def summary_table(s: dict) -> str:
                      f"(figures above cover the run until then)")
         st = s.get("supervisor_stop_after_stall")
         if st:
+            from experiments.metrics import STOP_AFTER_STALL_S
+
+            burst = (f"; {st['stalled_ms']:.0f} ms of stalls in the {1e3 * STOP_AFTER_STALL_S:.0f} ms before the stop"
+                     if st.get("stalls", 1) > 1 else "")
             lines.append(f"  {st['stop_after_ms']:.0f} ms after a {st['ms']:.0f} ms stall of this machine (it ended at "
-                         f"t = {st['t_s']:.3f} s): {st.get('why', 'a stall holds the last force for its whole length')}")
+                         f"t = {st['t_s']:.3f} s{burst}): {st.get('why', 'a stall holds the last force')}")
     st = s["staleness_ms"]
     lines.append(f"staleness ms: p50 {st['p50']:.2f}  p99 {st['p99']:.2f}  max {st['max']:.2f}")
     if s.get("wall_s") is not None and s.get("realtime_factor") is not None:
