@@ -144,7 +144,7 @@ def loop_comparison(seconds: float = 6.0, quick: bool = False) -> dict:
         "servo_tick_us": {"p50": float(np.percentile(tick, 50)), "p99": float(np.percentile(tick, 99))},
         # the simulated drive integrates its plant in the wait before each tick (Drive.prepare): its
         # cost, outside servo_tick_us (read -> publish), shown here so that none of the loop's work is hidden
-        "drive_prepare_us": _pct(cols["prepare_us"]) if "prepare_us" in cols else None,
+        "drive_prepare_us": _pct(cols["prepare_us"]),
         "servo_wake_p99_us": float(np.percentile(servo_wake, 99)),
         "bare_wake_p99_us": float(np.percentile(bare, 99)),
         "servo_over_bare_wake_p99": float(np.percentile(servo_wake, 99) / max(np.percentile(bare, 99), 1e-9)),

@@ -347,7 +347,7 @@ def summarize_run(run_dir: Path, setup: RunSetup, opts: LaunchOptions, rc_servo,
                  "overruns": servo.get("overruns"), "tick_compute_us": _pct(cols["compute_us"]),
                  # the drive's own work for the next sample, done while the loop waits (Drive.prepare):
                  # the simulated drive's plant integration, outside the tick's read -> publish
-                 "drive_prepare_us": _pct(cols["prepare_us"]) if "prepare_us" in cols else None},
+                 "drive_prepare_us": _pct(cols["prepare_us"])},
         "staleness_ms": _pct(cols["staleness_ms"]),
         "transport_us": {k: v for k, v in _pct(cols["snap_transport_us"][new]).items()},
         "dynamics_compute_us": {k: v for k, v in (server.get("compute_us") or {}).items()},

@@ -19,6 +19,8 @@ AXES = (("x_mm", 1e3), ("y_mm", 1e3), ("z_mm", 1e3), ("alpha_deg", 180 / np.pi),
 CHATTER_CUTOFF_HZ = 50.0
 ESTIMATE_FROM_S = 2.0
 STEADY_FROM_S = 0.1  # after the start transient (the command starts already moving)
+STALL_MS = STALL_NS * 1e-6  # a wake-up later than this is a stall (the loop's own threshold)
+AFTER_STALL_S = 0.1  # how long a stall's aftermath lasts (the loop's time constants are ~23 ms)
 
 
 def _block(cols, prefix, names=None):
@@ -118,7 +120,7 @@ def summarize(cols, controller: str, s0_mps: float, period_s: float, applied_xy=
     return res
 
 
-def boundary_exits_vs_stalls(cols, s0_mps: float, stall_ms: float = 5.0, window_ms: float = 50.0) -> dict:
+def boundary_exits_vs_stalls(cols, s0_mps: float, stall_ms: float = STALL_MS, window_ms: float = 50.0) -> dict:
     """Ticks with some ``|s_j| > s0``, and how many of them are *not* within ``window_ms`` after a stall.
 
     A stall is a wake-up more than ``stall_ms`` late. On real hardware a stall holds the force for
@@ -133,10 +135,6 @@ def boundary_exits_vs_stalls(cols, s0_mps: float, stall_ms: float = 5.0, window_
     near = (idx >= 0) & ((t[out] - stall_t[np.maximum(idx, 0)]) <= window_ms * 1e-3)
     return {"ticks_outside": int(out.sum()), "not_near_stall": int((~near).sum()), "stalls": int(stall_t.size),
             "window_ms": window_ms}
-
-
-STALL_MS = STALL_NS * 1e-6  # a wake-up later than this is a stall (the loop's own threshold)
-AFTER_STALL_S = 0.1  # how long a stall's aftermath lasts (the loop's time constants are ~23 ms)
 
 
 def away_from_stalls(cols, stall_ms: float = STALL_MS, after_s: float = AFTER_STALL_S,
@@ -194,7 +192,8 @@ def stall_before_stop(supervisor: dict | None, stalls: list) -> dict | None:
         min_ms = STALL_MADE_STOPS[reason]
     elif reason not in STALL_CAUSED_STOPS:
         return None
-    # (the list's times are rounded to the microsecond: a stop at the stall's own wake-up may read earlier)
+    # (a list rounded to the microsecond, as servo.json wrote it before, puts a stall up to 0.5 us
+    # after a stop at its own wake-up: accepted)
     window = [(t, ms) for t, ms in stalls or [] if t - 1e-6 <= t_stop <= t + STOP_AFTER_STALL_S]
     near = [(ms, t) for t, ms in window if ms >= min_ms]
     if not near:

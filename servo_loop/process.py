@@ -163,12 +163,16 @@ STALL_LIST_MAX = 100
 
 
 def _stall_list(cols) -> list:
-    """``[[t_s, late_ms], ...]``: the stalls (``loop.STALL_NS``), in time order (the longest 100 if more)."""
+    """``[[t_s, late_ms], ...]``: the stalls (``loop.STALL_NS``), in time order (the longest 100 if more).
+
+    ``t_s`` is the record's own value, not rounded: a supervisor stop on the tick that ended a
+    stall carries the same ``t_s`` and compares equal to it (``experiments.metrics.stall_before_stop``).
+    """
     late = cols["wake_late_us"] if cols["t_s"].size else np.zeros(0)
     i = np.flatnonzero(late > STALL_NS * 1e-3)
     if i.size > STALL_LIST_MAX:
         i = np.sort(i[np.argsort(late[i])[-STALL_LIST_MAX:]])
-    return [[round(float(cols["t_s"][j]), 6), round(float(late[j]) * 1e-3, 3)] for j in i]
+    return [[float(cols["t_s"][j]), round(float(late[j]) * 1e-3, 3)] for j in i]
 
 
 def summarize_servo(loop, link, hist, rt_applied: dict, reason: str, run_dir: Path) -> dict:

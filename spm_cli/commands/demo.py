@@ -27,6 +27,9 @@ class Demo:
         from experiments.launch import LaunchOptions
         from servo_loop.run_setup import RunSetup
 
+        from experiments.metrics import STOP_AFTER_STALL_S
+
+        from .sim_cmd import stall_text
         from .system_cmds import launch_table
 
         if launch is None:
@@ -43,9 +46,9 @@ class Demo:
                 break
             sup = summary.get("supervisor") or {}
             print(f"run {i} of at most {attempts}: the supervisor stopped the platform at t = "
-                  f"{summary['supervisor_stop_s']:.3f} s ({sup.get('reason')}), {st['stop_after_ms']:.0f} ms after a "
-                  f"{st['ms']:.0f} ms stall of this machine"
-                  + (f" ({st['stalled_ms']:.0f} ms of stalls in the 0.5 s before)" if st.get("stalls", 1) > 1 else "")
+                  f"{summary['supervisor_stop_s']:.3f} s ({sup.get('reason')}), {stall_text(st)}"
+                  + (f" ({st['stalled_ms']:.0f} ms of stalls in the {STOP_AFTER_STALL_S:g} s before)"
+                     if st["stalls"] > 1 else "")
                   + f": {st['why']}. Its run directory is kept "
                   f"({summary.get('run_dir')}); running the experiment again.\n", flush=True)
         if i > 1:

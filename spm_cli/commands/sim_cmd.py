@@ -10,6 +10,11 @@ _BREACH_VALUE = {"leg soft limit": ("length", " m"), "leg speed": ("rate", " m/s
                  "encoder jump": ("step", " m")}
 
 
+def stall_text(st: dict) -> str:
+    """``N ms after a M ms stall of this machine``, for a ``supervisor_stop_after_stall`` entry."""
+    return f"{st['stop_after_ms']:.0f} ms after a {st['ms']:.0f} ms stall of this machine"
+
+
 def summary_table(s: dict) -> str:
     """Human-readable summary of a run."""
     lines = [f"controller {s['controller']}, trajectory {s.get('trajectory')}, disturbance {s.get('disturbance')}, "
@@ -42,9 +47,8 @@ def summary_table(s: dict) -> str:
             from experiments.metrics import STOP_AFTER_STALL_S
 
             burst = (f"; {st['stalled_ms']:.0f} ms of stalls in the {1e3 * STOP_AFTER_STALL_S:.0f} ms before the stop"
-                     if st.get("stalls", 1) > 1 else "")
-            lines.append(f"  {st['stop_after_ms']:.0f} ms after a {st['ms']:.0f} ms stall of this machine (it ended at "
-                         f"t = {st['t_s']:.3f} s{burst}): {st.get('why', 'a stall holds the last force')}")
+                     if st["stalls"] > 1 else "")
+            lines.append(f"  {stall_text(st)} (it ended at t = {st['t_s']:.3f} s{burst}): {st['why']}")
     st = s["staleness_ms"]
     lines.append(f"staleness ms: p50 {st['p50']:.2f}  p99 {st['p99']:.2f}  max {st['max']:.2f}")
     if s.get("wall_s") is not None and s.get("realtime_factor") is not None:
