@@ -15,11 +15,12 @@ from numba import njit
 from spm_model import PlatformModel
 from spm_model import dynamics as dyn
 from spm_model import kinematics as kin
+from spm_model.layout import work_offsets
 from spm_model.linalg import lu_factor, lu_solve
 from spm_model.model import FK_MAX_ITER, FK_TOL_M
 
-_T_R, _T_ARMS, _T_UNITS, _T_LEN, _T_J = 0, 9, 27, 45, 51
-TMP_SIZE = 87
+_T, TMP_SIZE = work_offsets(("R", 9), ("arms", 18), ("units", 18), ("len", 6), ("J", 36))
+_T_R, _T_ARMS, _T_UNITS, _T_LEN, _T_J = _T["R"], _T["arms"], _T["units"], _T["len"], _T["J"]
 
 
 @njit(cache=True, nogil=True)
@@ -58,7 +59,7 @@ def dynamics_from_legs(model, legs, rates, guess, gvec, tol_m, max_iter, pose, t
 
 
 class DynamicsComputer:
-    """The constant model plus the server's work area and warm-start memory."""
+    """The constant model plus the server's work area and warm-start memory; results in ``data``."""
 
     def __init__(self, model: PlatformModel | None = None, tol_m: float = FK_TOL_M, max_iter: int = FK_MAX_ITER):
         self.model = model if model is not None else PlatformModel()
@@ -67,31 +68,22 @@ class DynamicsComputer:
         self.tol_m = float(tol_m)
         self.max_iter = int(max_iter)
         self.guess = self.model.home.copy()
-        self.pose = np.zeros(6)
-        self.twist = np.zeros(6)
-        self.M = np.zeros((6, 6))
-        self.V = np.zeros(6)
-        self.G = np.zeros(6)
-        self.J = np.zeros((6, 6))
-        self.fk_iterations = 0
-        self.fk_residual_m = 0.0
-        self.fk_converged = False
-        self.rcond = 0.0
+        self.data = self.model.create_data()  # pose, twist, M, V, G, J and the FK's outcome
         self._fk = np.zeros(kin.FK_WORK_SIZE)
         self._piv = np.zeros(6, dtype=np.int64)
         self._dyn = np.zeros(dyn.DYN_WORK_SIZE)
         self._tmp = np.zeros(TMP_SIZE)
 
     def compute(self, legs: np.ndarray, rates: np.ndarray) -> bool:
-        """Fill ``pose``, ``twist``, ``M``, ``V``, ``G``, ``J``; True when valid. Warm-starts from the last good pose."""
+        """Fill ``data`` from measured legs (m) and rates (m/s); True when valid. Warm-starts from the last good pose."""
+        d = self.data
         it, res, ok, rc = dynamics_from_legs(self.vector, legs, rates, self.guess, self.gvec, self.tol_m,
-                                             self.max_iter, self.pose, self.twist, self.M, self.V, self.G, self.J,
-                                             self._fk, self._piv, self._dyn, self._tmp)
-        self.fk_iterations, self.fk_residual_m, self.fk_converged, self.rcond = int(it), float(res), bool(ok), \
-            float(rc)
+                                             self.max_iter, d.pose, d.twist, d.M, d.V, d.G, d.J, self._fk, self._piv,
+                                             self._dyn, self._tmp)
+        d.fk_iterations, d.fk_residual_m, d.fk_converged, d.rcond = int(it), float(res), bool(ok), float(rc)
         valid = bool(ok) and rc > 0.0
         if valid:
-            self.guess[:] = self.pose
+            self.guess[:] = d.pose
         return valid
 
     def reset(self) -> None:

@@ -7,17 +7,24 @@ dynamics (``dynamics_server.compute``), pads the cycle to the timing model's dur
 never blocks the servo, and the servo never waits for it. Injected faults of the snapshot
 path (publish delay, drop probability, extra compute time) serve the latency experiments.
 
-Start-up: kernels compiled and warmed, session opened (loopback only by default), the
-liveliness token declared; then one JSON line ``{"event": "ready", "endpoints": [...]}`` on
-stdout. SIGINT/SIGTERM or a ``shutdown`` run-control message end it with exit code 0 after
-writing its statistics (``dynamics_server.json`` in ``--run-dir``).
+Configuration: one validated, frozen :class:`ServerConfig`, read from ``--config FILE`` (JSON,
+what ``spm launch`` writes as ``RUN_DIR/server_config.json``) and/or given as command-line
+options, which override the file's values.
+
+Start-up (:func:`main`): the configuration validated (or exit 2), kernels compiled and warmed,
+the session opened (loopback only by default) and every publisher, subscriber and the
+liveliness token declared in one ``ExitStack``; then one JSON line ``{"event": "ready",
+"endpoints": [...]}`` on stdout. SIGINT/SIGTERM or a ``shutdown`` run-control message end it with
+exit code 0 after writing its statistics (``dynamics_server.json`` in the run directory).
 """
 
 from __future__ import annotations
 
 import argparse
-import faulthandler
 import collections
+import contextlib
+import dataclasses
+import faulthandler
 import json
 import os
 import signal
@@ -25,17 +32,26 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from spm_model import ParameterError, PlatformModel
+from spm_model import OptionError, SetupError, ValidationError
+from spm_model.argcheck import boolean, directory_path, endpoints_list, integer, real, text
 
-from .compute import DynamicsComputer
 from .timing import CycleTiming, DelayModel
+
+if TYPE_CHECKING:
+    from spm_model import PlatformModel
+
+CONFIG_NAME = "server_config.json"
+SEED_MAX = 2 ** 32 - 1
 
 
 @dataclass(frozen=True)
 class ServerConfig:
+    """Everything the dynamics server needs, validated; ``spm launch`` writes it as JSON."""
+
     namespace: str = "spm"
     listen: tuple = ("tcp/127.0.0.1:0",)
     connect: tuple = ()
@@ -47,21 +63,40 @@ class ServerConfig:
     server_id: str = "dynamics-server"
     run_dir: str | None = None
     auth_file: str | None = None  # JSON {"usrpwd": {...}, "tls": {...}} (protocol.zenoh_config.security_from_file)
+    allow_remote: bool = False
 
     def __post_init__(self):
+        from protocol.keys import validate_namespace
+
+        validate_namespace(self.namespace)
+        for name in ("listen", "connect"):
+            object.__setattr__(self, name, endpoints_list(f"--{name}", getattr(self, name)))
         CycleTiming.parse(self.timing)
         DelayModel.parse(self.publish_delay, "--publish-delay")
         DelayModel.parse(self.extra_compute, "--extra-compute")
-        if not (isinstance(self.drop_probability, (int, float)) and 0.0 <= self.drop_probability <= 1.0):
-            raise ParameterError("--drop-probability", self.drop_probability, "must be a probability in [0, 1]")
-        if isinstance(self.seed, bool) or not (isinstance(self.seed, int) and 0 <= self.seed < 2 ** 32):
-            raise ParameterError("--seed", self.seed, "must be an integer in [0, 2^32)")
-        if not (isinstance(self.server_id, str) and 0 < len(self.server_id) <= 64):
-            raise ParameterError("--server-id", self.server_id, "must be 1..64 characters")
-        if self.run_dir is not None:  # created on start-up: an existing file (or one on its path) is in the way
-            d = Path(self.run_dir)
-            if d.exists() and not d.is_dir() or any(q.exists() and not q.is_dir() for q in d.parents):
-                raise ParameterError("--run-dir", self.run_dir, "must be a directory path (a file is in the way)")
+        real("--drop-probability", self.drop_probability, 0.0, 1.0, what="a probability")
+        integer("--seed", self.seed, 0, SEED_MAX)
+        text("--server-id", self.server_id, min_chars=1, max_chars=64)
+        directory_path("--run-dir", self.run_dir)
+        if self.auth_file is not None and not isinstance(self.auth_file, str):
+            raise OptionError("--auth-file", self.auth_file, "must be a file name or null")
+        boolean("--allow-remote", self.allow_remote)
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=1)
+
+    @classmethod
+    def from_json(cls, text_: str, source: str) -> "ServerConfig":
+        try:
+            d = json.loads(text_)
+        except ValueError as e:
+            raise OptionError("--config", source, f"is not JSON ({e})") from None
+        names = {f.name for f in dataclasses.fields(cls)}
+        if not isinstance(d, dict):
+            raise OptionError("--config", source, f"must be a JSON object, not {json.dumps(d)[:60]}")
+        if set(d) - names:
+            raise OptionError("--config", source, f"has unknown keys {sorted(set(d) - names)}; allowed: {sorted(names)}")
+        return cls(**{k: tuple(v) if k in ("listen", "connect") and isinstance(v, list) else v for k, v in d.items()})
 
 
 class ServerStats:
@@ -107,10 +142,9 @@ class ServerStats:
                 "longest_cycle_gap_ms": self.longest_gap_ms}
 
 
-# Sleep until 300 us before a deadline, then spin. Measured in A/B runs on this 2-core VM: a
-# server that spins through its whole 2-3 ms cycle shortens the snapshot transport by ~200 us but
-# slows the servo's tick (p50 124-183 us against 103-145) by competing for the cores; staleness
-# p50 is 5.0 ms either way. SPM_SERVER_SPIN_US overrides it for such experiments.
+# Sleep until 300 us before a deadline, then spin: a server that spins through its whole 2-3 ms
+# cycle shortens the snapshot transport but slows the servo's tick by competing for the cores
+# (the A/B runs and their date: docs/architecture.md). SPM_SERVER_SPIN_US overrides it.
 SPIN_NS = int(float(os.environ.get("SPM_SERVER_SPIN_US", "300")) * 1000)
 IDLE_AFTER_NS = 200_000_000  # no new servo state for this long: stop cycling, idle until one comes
 
@@ -130,17 +164,34 @@ def _wait_until(deadline_ns: int, spin_ns: int = SPIN_NS, service=None) -> int:
             os.sched_yield()
 
 
+@dataclass
+class Ports:
+    """The server's declared zenoh handles (held in the caller's ``ExitStack``)."""
+
+    states: object  # subscriber of servo states, ring of 1
+    control: object  # subscriber of run control, FIFO
+    snapshots: object  # publisher of snapshots
+
+
 class DynamicsServer:
+    """The server's cycle over its ports; ``run`` returns its statistics."""
+
     def __init__(self, cfg: ServerConfig, model: PlatformModel | None = None):
         self.cfg = cfg
         self.timing = CycleTiming.parse(cfg.timing)
         self.publish_delay = DelayModel.parse(cfg.publish_delay, "--publish-delay")
         self.extra = DelayModel.parse(cfg.extra_compute, "--extra-compute")
+        from .compute import DynamicsComputer  # the numba kernels: imported to run, not for --help
+
         self.rng = np.random.default_rng(cfg.seed)
         self.computer = DynamicsComputer(model)
         self.stats = ServerStats()
         self.stop = False
+        self.stop_reason = ""
         self._pending = collections.deque()  # (due_ns, snapshot copy)
+        # sequence numbers start at the wall clock's microseconds, so a restarted server continues
+        # above its predecessor's and the servo's gate does not take its snapshots for replays
+        self._seq = time.time_ns() // 1000
 
     def warm_up(self) -> None:
         from protocol import codec
@@ -151,36 +202,42 @@ class DynamicsServer:
         c.reset()
         codec.warm_up()
 
-    def run(self, session, keys, announce) -> dict:
+    def _take_control(self, ports: Ports) -> None:
+        from protocol.codec import DecodeError, decode_control
+
+        m = ports.control.try_recv()
+        while m is not None:
+            try:
+                rc = decode_control(m.payload.to_bytes())
+                if rc.command == "shutdown":
+                    self.stop = True
+                    self.stop_reason = f"run control shutdown: {rc.reason}"
+            except DecodeError:
+                self.stats.decode_errors += 1
+            m = ports.control.try_recv()
+
+    def run(self, ports: Ports) -> dict:
+        """Cycle until stopped (a signal sets ``stop``, or a ``shutdown`` message); returns ``ServerStats.summary()``."""
         import zenoh
 
-        from protocol.codec import DecodeError, decode_control, decode_servo_state, encode
+        from protocol.codec import DecodeError, decode_servo_state, encode
         from protocol.messages import DynamicsSnapshot
 
-        sub = session.declare_subscriber(keys.servo_state, zenoh.handlers.RingChannel(1))
-        ctl = session.declare_subscriber(keys.control, zenoh.handlers.FifoChannel(16))
-        pub = session.declare_publisher(keys.snapshot, express=True, priority=zenoh.Priority.REAL_TIME,
-                                        congestion_control=zenoh.CongestionControl.DROP)
-        token = session.liveliness().declare_token(keys.alive_dynamics)
-        announce()
         snap = DynamicsSnapshot.empty()
         snap.server_id = self.cfg.server_id
         c = self.computer
         st = self.stats
         latest = None
         latest_arrival = 0
-        # sequence numbers start at the wall clock's microseconds, so a restarted server continues
-        # above its predecessor's and the servo's gate does not take its snapshots for replays
-        seq = time.time_ns() // 1000
         next_period = time.monotonic_ns()
         last_cycle_end = None
 
         def put(s, now):
             s.publish_time_ns = now
             try:
-                pub.put(encode(s))
+                ports.snapshots.put(encode(s))
                 st.published += 1
-            except Exception:  # noqa: BLE001 -- counted; the server keeps serving
+            except (zenoh.ZError, ValueError):  # a failed put or an unencodable snapshot: counted, serving on
                 st.publish_errors += 1
 
         def service(now):
@@ -188,125 +245,115 @@ class DynamicsServer:
                 _, s = self._pending.popleft()
                 put(s, time.monotonic_ns())
 
-        try:
-            while not self.stop:
-                m = ctl.try_recv()
-                while m is not None:
-                    try:
-                        rc = decode_control(m.payload.to_bytes())
-                        if rc.command == "shutdown":
-                            self.stop = True
-                    except DecodeError:
-                        st.decode_errors += 1
-                    m = ctl.try_recv()
-                if self.stop:
-                    break
-                if self.timing.kind == "period":
-                    _wait_until(next_period, service=service)
-                    next_period += int(self.timing.a_ms * 1e6)
-                    now = time.monotonic_ns()
-                    if next_period <= now:  # skipped periods: realign, do not bunch
-                        next_period = now + int(self.timing.a_ms * 1e6)
-                s = sub.try_recv()
-                if s is not None:
-                    try:
-                        latest = decode_servo_state(s.payload.to_bytes())
-                        latest_arrival = time.monotonic_ns()
-                        st.states_seen += 1
-                    except DecodeError:
-                        st.decode_errors += 1
-                        s = None
-                idle = latest is None or time.monotonic_ns() - latest_arrival > IDLE_AFTER_NS
-                if idle or (self.timing.kind == "fast" and s is None):
-                    service(time.monotonic_ns())
-                    if idle:
-                        time.sleep(1e-3)  # no servo (yet, or any more): wait without spinning
-                    else:
-                        os.sched_yield()
-                    continue
-                start = time.monotonic_ns()
-                if last_cycle_end is not None:
-                    st.longest_gap_ms = max(st.longest_gap_ms, (start - last_cycle_end) * 1e-6)
-                ok = c.compute(latest.legs_m, latest.leg_rates_mps)
-                kernel_end = time.monotonic_ns()
-                target = self.timing.cycle_ns(self.rng) + self.extra.sample_ns(self.rng)
-                end = _wait_until(start + target, service=service) if target > 0 else kernel_end
-                last_cycle_end = end
-                st.cycles += 1
-                st.add((kernel_end - start) * 1e-3, (end - start) * 1e-3)
-                if not ok:
-                    st.fk_failed += 1
-                    c.reset()
-                    continue
-                snap.run_id = latest.run_id
-                snap.seq = seq
-                seq += 1
-                snap.state_seq = latest.seq
-                snap.state_sample_time_ns = latest.sample_time_ns
-                snap.compute_start_ns = start
-                snap.compute_end_ns = end
-                snap.pose[:] = c.pose
-                snap.twist[:] = c.twist
-                snap.fk_iterations = c.fk_iterations
-                snap.fk_residual_m = c.fk_residual_m
-                snap.fk_converged = c.fk_converged
-                snap.M[:] = c.M
-                snap.V[:] = c.V
-                snap.G[:] = c.G
-                snap.J[:] = c.J
-                if self.cfg.drop_probability > 0.0 and self.rng.uniform() < self.cfg.drop_probability:
-                    st.dropped += 1
-                    continue
-                d = self.publish_delay.sample_ns(self.rng)
-                if d > 0:
-                    st.delayed += 1
-                    self._pending.append((end + d, _copy(snap)))
-                    service(time.monotonic_ns())
-                else:
-                    put(snap, time.monotonic_ns())
-        finally:
-            for h in (token, sub, ctl, pub):
+        while not self.stop:
+            self._take_control(ports)
+            if self.stop:
+                break
+            if self.timing.kind == "period":
+                _wait_until(next_period, service=service)
+                next_period += int(self.timing.a_ms * 1e6)
+                now = time.monotonic_ns()
+                if next_period <= now:  # skipped periods: realign, do not bunch
+                    next_period = now + int(self.timing.a_ms * 1e6)
+            s = ports.states.try_recv()
+            if s is not None:
                 try:
-                    h.undeclare()
-                except Exception:  # noqa: BLE001
-                    pass
+                    latest = decode_servo_state(s.payload.to_bytes())
+                    latest_arrival = time.monotonic_ns()
+                    st.states_seen += 1
+                except DecodeError:
+                    st.decode_errors += 1
+                    s = None
+            idle = latest is None or time.monotonic_ns() - latest_arrival > IDLE_AFTER_NS
+            if idle or (self.timing.kind == "fast" and s is None):
+                service(time.monotonic_ns())
+                if idle:
+                    time.sleep(1e-3)  # no servo (yet, or any more): wait without spinning
+                else:
+                    os.sched_yield()
+                continue
+            start = time.monotonic_ns()
+            if last_cycle_end is not None:
+                st.longest_gap_ms = max(st.longest_gap_ms, (start - last_cycle_end) * 1e-6)
+            ok = c.compute(latest.legs_m, latest.leg_rates_mps)
+            kernel_end = time.monotonic_ns()
+            target = self.timing.cycle_ns(self.rng) + self.extra.sample_ns(self.rng)
+            end = _wait_until(start + target, service=service) if target > 0 else kernel_end
+            last_cycle_end = end
+            st.cycles += 1
+            st.add((kernel_end - start) * 1e-3, (end - start) * 1e-3)
+            if not ok:
+                st.fk_failed += 1
+                c.reset()
+                continue
+            snap.run_id = latest.run_id
+            snap.seq = self._seq
+            self._seq += 1
+            snap.state_seq = latest.seq
+            snap.state_sample_time_ns = latest.sample_time_ns
+            snap.compute_start_ns = start
+            snap.compute_end_ns = end
+            snap.set_terms(c.data)
+            if self.cfg.drop_probability > 0.0 and self.rng.uniform() < self.cfg.drop_probability:
+                st.dropped += 1
+                continue
+            d = self.publish_delay.sample_ns(self.rng)
+            if d > 0:
+                st.delayed += 1
+                self._pending.append((end + d, snap.copy()))
+                service(time.monotonic_ns())
+            else:
+                put(snap, time.monotonic_ns())
         return st.summary()
-
-
-def _copy(s):
-    from protocol.messages import DynamicsSnapshot
-
-    return DynamicsSnapshot(s.run_id, s.seq, s.state_seq, s.state_sample_time_ns, s.compute_start_ns,
-                            s.compute_end_ns, s.publish_time_ns, s.pose.copy(), s.twist.copy(), s.fk_iterations,
-                            s.fk_residual_m, s.fk_converged, s.M.copy(), s.V.copy(), s.G.copy(), s.J.copy(),
-                            s.server_id)
 
 
 def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
     p = p or argparse.ArgumentParser(prog="python -m dynamics_server", description=__doc__.split("\n")[0])
-    p.add_argument("--namespace", default="spm", help="key-expression namespace (default spm)")
+    p.add_argument("--config", default=None, metavar="FILE",
+                   help=f"JSON configuration (the keys of ServerConfig; spm launch writes RUN_DIR/{CONFIG_NAME}); "
+                        "the options below override it")
+    p.add_argument("--namespace", default=None, help="key-expression namespace (default spm)")
     p.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
                    help="zenoh endpoint to listen on (default tcp/127.0.0.1:0: loopback, OS-chosen port)")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help="zenoh endpoint to connect to")
-    p.add_argument("--timing", default="pc:2:3", help="pc:A:B (default pc:2:3), pc-normal:MEAN:SD, period:P, fast (ms)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--publish-delay", default="none", help="injected publish delay: none, const:D, uniform:A:B, "
-                                                           "normal:MEAN:SD (ms)")
-    p.add_argument("--drop-probability", type=float, default=0.0, help="probability of dropping a snapshot")
-    p.add_argument("--extra-compute", default="none", help="injected extra compute time per cycle (same forms)")
-    p.add_argument("--server-id", default="dynamics-server")
+    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help="zenoh endpoint to connect to")
+    p.add_argument("--timing", default=None, help="pc:A:B (default pc:2:3), pc-normal:MEAN:SD, period:P, fast (ms)")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--publish-delay", default=None, help="injected publish delay: none, const:D, uniform:A:B, "
+                                                          "normal:MEAN:SD (ms)")
+    p.add_argument("--drop-probability", type=float, default=None, help="probability of dropping a snapshot")
+    p.add_argument("--extra-compute", default=None, help="injected extra compute time per cycle (same forms)")
+    p.add_argument("--server-id", default=None)
     p.add_argument("--run-dir", default=None, help="write dynamics_server.json (statistics) here on exit")
     p.add_argument("--auth-file", default=None, help="JSON security settings: zenoh user/password (usrpwd) and/or "
                                                      "TLS certificates (docs/security.md)")
-    p.add_argument("--allow-remote", action="store_true", help="permit non-loopback endpoints (multi-host use)")
+    p.add_argument("--allow-remote", action="store_true", default=None,
+                   help="permit non-loopback endpoints (multi-host use)")
     return p
 
 
+_ARG_FIELDS = {"namespace": "namespace", "listen": "listen", "connect": "connect", "timing": "timing", "seed": "seed",
+               "publish_delay": "publish_delay", "drop_probability": "drop_probability",
+               "extra_compute": "extra_compute", "server_id": "server_id", "run_dir": "run_dir",
+               "auth_file": "auth_file", "allow_remote": "allow_remote"}
+
+
 def config_from_args(a) -> ServerConfig:
-    return ServerConfig(namespace=a.namespace, listen=tuple(a.listen or ("tcp/127.0.0.1:0",)),
-                        connect=tuple(a.connect), timing=a.timing, seed=a.seed, publish_delay=a.publish_delay,
-                        drop_probability=a.drop_probability, extra_compute=a.extra_compute, server_id=a.server_id,
-                        run_dir=a.run_dir, auth_file=a.auth_file)
+    """The file's configuration (``--config``) with every option given on the command line applied over it."""
+    base: dict = {}
+    if a.config is not None:
+        p = Path(a.config)
+        if not p.is_file():
+            raise OptionError("--config", a.config, "must be an existing JSON configuration file")
+        try:
+            base = dataclasses.asdict(ServerConfig.from_json(p.read_text(), source=a.config))
+        except (OSError, UnicodeDecodeError) as e:
+            raise OptionError("--config", a.config, f"must be a readable text file ({e})") from None
+    for arg, fld in _ARG_FIELDS.items():
+        v = getattr(a, arg)
+        if v is not None:
+            base[fld] = tuple(v) if fld in ("listen", "connect") else v
+    return ServerConfig(**base)
 
 
 def main(argv=None, args=None) -> int:
@@ -314,43 +361,56 @@ def main(argv=None, args=None) -> int:
     try:
         cfg = config_from_args(a)
         from protocol.keys import Keys
-        from protocol.zenoh_config import listening_endpoints, open_session, secure_settings
+        from protocol.zenoh_config import secure_settings
 
         keys = Keys(cfg.namespace)
         settings = secure_settings(cfg.auth_file, listen=cfg.listen, connect=cfg.connect,
-                                   allow_remote=bool(getattr(a, "allow_remote", False)))
-    except ParameterError as e:
+                                   allow_remote=cfg.allow_remote)
+    except (ValidationError, SetupError) as e:
         sys.stderr.write(f"dynamics-server: error: {e}\n")
         return 2
     server = DynamicsServer(cfg)
 
     def on_signal(signum, frame):
         server.stop = True
+        server.stop_reason = signal.Signals(signum).name
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # kill -USR1 PID: every thread's stack to stderr
     server.warm_up()
-    session = open_session(settings)
-    try:
-        endpoints = listening_endpoints(session)
-
-        def announce():
-            line = {"event": "ready", "role": "dynamics_server", "pid": os.getpid(), "endpoints": endpoints,
-                    "namespace": cfg.namespace, "timing": server.timing.text()}
-            if cfg.run_dir:
-                Path(cfg.run_dir).mkdir(parents=True, exist_ok=True)
-                (Path(cfg.run_dir) / "dynamics_server.endpoints.json").write_text(json.dumps(line) + "\n")
-            sys.stdout.write(json.dumps(line) + "\n")
-            sys.stdout.flush()
-
-        summary = server.run(session, keys, announce)
-    finally:
-        for sig in (signal.SIGTERM, signal.SIGINT):  # shutting down: a late signal must not kill the write-up
-            signal.signal(sig, signal.SIG_IGN)
-        session.close()
+    summary = serve(server, cfg, keys, settings)
     summary.update({"config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.__dict__.items()},
-                    "timing": server.timing.text()})
+                    "timing": server.timing.text(), "exit_reason": server.stop_reason or "stopped"})
     if cfg.run_dir:
         (Path(cfg.run_dir) / "dynamics_server.json").write_text(json.dumps(summary, indent=1) + "\n")
     return 0
+
+
+def serve(server: DynamicsServer, cfg: ServerConfig, keys, settings) -> dict:
+    """Open the session and the server's ports, announce ``ready``, run; everything released on the way out."""
+    import zenoh
+
+    from protocol.zenoh_config import listening_endpoints, open_session
+
+    with contextlib.ExitStack() as stack:
+        session = stack.enter_context(open_session(settings))
+        ports = Ports(
+            states=stack.enter_context(session.declare_subscriber(keys.servo_state, zenoh.handlers.RingChannel(1))),
+            control=stack.enter_context(session.declare_subscriber(keys.control, zenoh.handlers.FifoChannel(16))),
+            snapshots=stack.enter_context(session.declare_publisher(
+                keys.snapshot, express=True, priority=zenoh.Priority.REAL_TIME,
+                congestion_control=zenoh.CongestionControl.DROP)))
+        stack.enter_context(session.liveliness().declare_token(keys.alive_dynamics))
+        line = {"event": "ready", "role": "dynamics_server", "pid": os.getpid(), "endpoints": listening_endpoints(session),
+                "namespace": cfg.namespace, "timing": server.timing.text()}
+        if cfg.run_dir:
+            Path(cfg.run_dir).mkdir(parents=True, exist_ok=True)
+            (Path(cfg.run_dir) / "dynamics_server.endpoints.json").write_text(json.dumps(line) + "\n")
+        sys.stdout.write(json.dumps(line) + "\n")
+        sys.stdout.flush()
+        try:
+            return server.run(ports)
+        finally:
+            for sig in (signal.SIGTERM, signal.SIGINT):  # shutting down: a late signal must not kill the write-up
+                signal.signal(sig, signal.SIG_IGN)

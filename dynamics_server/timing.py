@@ -1,66 +1,73 @@
-"""Cycle timing of the dynamics server, and the delay distributions used to inject latency.
+"""Timing of the dynamics server: its cycle, the injected delays, and the simulated link's staleness models.
 
-``--timing``: ``pc:A:B`` (default ``pc:2:3``, the paper's PC: each cycle takes between A and B
-ms, uniformly, from the newest servo state; the result is delivered at the cycle's end and the
-next cycle begins), ``pc-normal:MEAN:SD`` (the same with a normal cycle time, clipped at 0),
-``period:P`` (a cycle every P ms on absolute deadlines) and ``fast`` (as fast as it can: one
-cycle per new servo state, no padding).
+Every option here is a ``kind:A:B`` string, parsed by the one spec parser
+(``spm_model.argcheck.Spec``); times are in ms.
 
-Delay models (``--publish-delay``, ``--extra-compute``): ``none``, ``const:D``,
-``uniform:A:B``, ``normal:MEAN:SD`` (ms, clipped at 0).
+``--timing`` (the real server's cycle): ``pc:A:B`` (default ``pc:2:3``, the paper's PC: each
+cycle takes between A and B ms, uniformly, from the newest servo state; the result is
+delivered at the cycle's end and the next cycle begins), ``pc-normal:MEAN:SD`` (the same with a
+normal cycle time, clipped at 0), ``period:P`` (a cycle every P ms on absolute deadlines) and
+``fast`` (as fast as it can: one cycle per new servo state, no padding).
+
+Delay models (``--publish-delay``, ``--extra-compute``): ``none``, ``const:D``, ``uniform:A:B``,
+``normal:MEAN:SD`` (clipped at 0).
+
+``--staleness`` (``spm simulate``'s timing model of the whole server, ``simulated_link``):
+
+* ``none``: computed in the same tick from that tick's state (staleness 0);
+* ``const:D``: one per tick, D ms late;
+* ``uniform:A:B``: one per tick, each between A and B ms late (seeded; a snapshot overtaken by
+  a newer one is dropped, as the servo's gate drops out-of-order sequence numbers);
+* ``period:P:D``: one every P ms, D ms late (update period separate from latency);
+* ``pc:A:B`` (default ``pc:2:3``): the paper's PC; each cycle starts from the newest servo
+  state, takes between A and B ms, delivers at its end, and the next cycle begins;
+* ``frozen``: M, V, G computed once at home, never updated (a reference, not a timing);
+* ``trace:RUN_DIR``: the snapshot timing recorded by a real ``spm launch`` run, replayed.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
-from spm_model import ParameterError
+from spm_model import OptionError
+from spm_model.argcheck import Spec
 
 _TIMING_HELP = "must be pc:A:B, pc-normal:MEAN:SD, period:P or fast (ms, 0 <= A <= B)"
 _DELAY_HELP = "must be none, const:D, uniform:A:B or normal:MEAN:SD (ms, >= 0)"
+_STALENESS_HELP = "must be none, const:D, uniform:A:B, period:P:D, pc:A:B, frozen or trace:RUN_DIR (ms, 0 <= A <= B)"
+_TIMING_FORMS = {"fast": (), "period": ("P",), "pc": ("A", "B"), "pc-normal": ("MEAN", "SD")}
+_DELAY_FORMS = {"none": (), "const": ("D",), "uniform": ("A", "B"), "normal": ("MEAN", "SD")}
+_STALENESS_FORMS = {"none": (), "frozen": (), "const": ("D",), "uniform": ("A", "B"), "period": ("P", "D"),
+                    "pc": ("A", "B")}
 
 
-def _nums(option, text, parts, n, help_):
-    if len(parts) != n:
-        raise ParameterError(option, text, help_)
-    try:
-        v = [float(p) for p in parts]
-    except ValueError:
-        raise ParameterError(option, text, help_) from None
-    if not all(math.isfinite(x) and x >= 0 for x in v):
-        raise ParameterError(option, text, help_)
-    return v
+def _text(kind: str, a: float, b: float, nargs: int) -> str:
+    return kind if nargs == 0 else (f"{kind}:{a:g}" if nargs == 1 else f"{kind}:{a:g}:{b:g}")
 
 
 @dataclass(frozen=True)
 class CycleTiming:
+    """The real server's cycle (``--timing``)."""
+
     kind: str = "pc"
     a_ms: float = 2.0
     b_ms: float = 3.0
 
     @staticmethod
     def parse(text: str, option: str = "--timing") -> "CycleTiming":
-        parts = str(text).split(":")
-        k = parts[0]
-        if k == "fast" and len(parts) == 1:
+        kind, v = Spec(option, _TIMING_FORMS, _TIMING_HELP).parse(text)
+        if kind == "fast":
             return CycleTiming("fast", 0.0, 0.0)
-        if k == "period":
-            (p,) = _nums(option, text, parts[1:], 1, _TIMING_HELP)
-            if p <= 0:
-                raise ParameterError(option, text, "period:P needs P > 0 ms")
-            return CycleTiming("period", p, p)
-        if k == "pc":
-            a, b = _nums(option, text, parts[1:], 2, _TIMING_HELP)
-            if a > b or b <= 0:
-                raise ParameterError(option, text, _TIMING_HELP)
-            return CycleTiming("pc", a, b)
-        if k == "pc-normal":
-            m, sd = _nums(option, text, parts[1:], 2, _TIMING_HELP)
-            return CycleTiming("pc-normal", m, sd)
-        raise ParameterError(option, text, _TIMING_HELP)
+        if kind == "period":
+            if v[0] <= 0:
+                raise OptionError(option, text, "period:P needs P > 0 ms")
+            return CycleTiming("period", v[0], v[0])
+        if kind == "pc" and (v[0] > v[1] or v[1] <= 0):
+            raise OptionError(option, text, _TIMING_HELP)
+        return CycleTiming(kind, v[0], v[1])
 
     def cycle_ns(self, rng: np.random.Generator) -> int:
         """Target duration of one cycle (ns); 0 for ``fast`` (no padding)."""
@@ -71,37 +78,29 @@ class CycleTiming:
         return 0
 
     def text(self) -> str:
-        if self.kind == "fast":
-            return "fast"
-        if self.kind == "period":
-            return f"period:{self.a_ms:g}"
-        return f"{self.kind}:{self.a_ms:g}:{self.b_ms:g}"
+        return _text(self.kind, self.a_ms, self.b_ms, len(_TIMING_FORMS[self.kind]))
 
 
 @dataclass(frozen=True)
 class DelayModel:
+    """An injected delay (``--publish-delay``, ``--extra-compute``)."""
+
     kind: str = "none"
     a_ms: float = 0.0
     b_ms: float = 0.0
 
     @staticmethod
     def parse(text: str | None, option: str) -> "DelayModel":
-        if text is None or text == "none":
+        if text is None:
             return DelayModel()
-        parts = str(text).split(":")
-        k = parts[0]
-        if k == "const":
-            (d,) = _nums(option, text, parts[1:], 1, _DELAY_HELP)
-            return DelayModel("const", d, d)
-        if k == "uniform":
-            a, b = _nums(option, text, parts[1:], 2, _DELAY_HELP)
-            if a > b:
-                raise ParameterError(option, text, _DELAY_HELP)
-            return DelayModel("uniform", a, b)
-        if k == "normal":
-            m, sd = _nums(option, text, parts[1:], 2, _DELAY_HELP)
-            return DelayModel("normal", m, sd)
-        raise ParameterError(option, text, _DELAY_HELP)
+        kind, v = Spec(option, _DELAY_FORMS, _DELAY_HELP).parse(text)
+        if kind == "none":
+            return DelayModel()
+        if kind == "const":
+            return DelayModel("const", v[0], v[0])
+        if kind == "uniform" and v[0] > v[1]:
+            raise OptionError(option, text, _DELAY_HELP)
+        return DelayModel(kind, v[0], v[1])
 
     def sample_ns(self, rng: np.random.Generator) -> int:
         if self.kind == "none":
@@ -113,8 +112,47 @@ class DelayModel:
         return int(max(0.0, rng.normal(self.a_ms, self.b_ms)) * 1e6)
 
     def text(self) -> str:
-        if self.kind == "none":
-            return "none"
+        return "none" if self.kind == "none" else _text(self.kind, self.a_ms, self.b_ms, 1 if self.kind == "const"
+                                                        else 2)
+
+
+@dataclass(frozen=True)
+class StalenessModel:
+    """The simulated link's timing model (``--staleness``)."""
+
+    kind: str = "pc"
+    a_ms: float = 2.0
+    b_ms: float = 3.0
+    trace_dir: str | None = None
+
+    @staticmethod
+    def parse(text: str) -> "StalenessModel":
+        opt = "--staleness"
+        kind, v = Spec(opt, _STALENESS_FORMS, _STALENESS_HELP, path_kinds=("trace",)).parse(text)
+        if kind == "trace":
+            d = v[0]
+            if not (Path(d) / "record.json").exists():
+                raise OptionError(opt, text, f"trace directory {d!r} holds no record.json of a spm launch run")
+            return StalenessModel("trace", 0.0, 0.0, d)
+        if kind == "const":
+            return StalenessModel("const", v[0], v[0])
+        if kind in ("uniform", "pc"):
+            if v[0] > v[1]:
+                raise OptionError(opt, text, _STALENESS_HELP)
+            if kind == "pc" and v[1] <= 0:
+                raise OptionError(opt, text, "pc:A:B needs B > 0 ms (a cycle takes time)")
+            return StalenessModel(kind, v[0], v[1])
+        if kind == "period":
+            if v[0] <= 0:
+                raise OptionError(opt, text, "period:P:D needs P > 0 ms")
+            return StalenessModel("period", v[0], v[1])
+        return StalenessModel(kind, 0.0, 0.0)
+
+    def text(self) -> str:
+        if self.kind in ("none", "frozen"):
+            return self.kind
+        if self.kind == "trace":
+            return f"trace:{self.trace_dir}"
         if self.kind == "const":
             return f"const:{self.a_ms:g}"
         return f"{self.kind}:{self.a_ms:g}:{self.b_ms:g}"

@@ -11,11 +11,6 @@ import time
 
 import numpy as np
 
-from spm_model import PlatformModel
-from spm_model import dynamics as dyn
-from spm_model import kinematics as kin
-from spm_model import reference as ref
-
 
 def median_us(fn, n: int, warmup: int = 20, repeats: int = 5) -> float:
     """Median over ``repeats`` batches of the mean per-call time of ``n`` calls, microseconds."""
@@ -32,6 +27,11 @@ def median_us(fn, n: int, warmup: int = 20, repeats: int = 5) -> float:
 
 def bench_model(quick: bool = False) -> dict:
     """IK, warm-started FK and the joint-space dynamics, kernel and numpy reference."""
+    from spm_model import PlatformModel
+    from spm_model import dynamics as dyn
+    from spm_model import kinematics as kin
+    from spm_model import reference as ref
+
     n = 2000 if quick else 20000
     nr = 50 if quick else 300
     m = PlatformModel()
@@ -81,6 +81,7 @@ def bench_model(quick: bool = False) -> dict:
 def bench_servo(quick: bool = False) -> dict:
     """One controller update from Python, and the 10 s paper simulation's speed."""
     from servo_loop.controllers import Controller, ControllerConfig
+    from spm_model import PlatformModel
 
     from .simulate import RunOptions, SimulationSetup, simulate, warm_up_kernels
 

@@ -32,19 +32,17 @@ def sink_main(n: int, timeout_s: float) -> None:
     from protocol.codec import decode_snapshot
     from protocol.zenoh_config import listening_endpoints, open_session
 
-    s = open_session()
-    sub = s.declare_subscriber("spm-bench/snap", zenoh.handlers.FifoChannel(4096))
-    print(json.dumps({"endpoints": listening_endpoints(s)}), flush=True)
-    lat = []
-    end = time.monotonic() + timeout_s
-    while len(lat) < n and time.monotonic() < end:
-        smp = sub.try_recv()
-        if smp is None:
-            continue  # spin: the arrival time is taken as soon as the sample is there
-        now = time.monotonic_ns()
-        lat.append((now - decode_snapshot(smp.payload.to_bytes()).publish_time_ns) / 1e3)
-    print(json.dumps({"latency_us": lat}), flush=True)
-    s.close()
+    with open_session() as s, s.declare_subscriber("spm-bench/snap", zenoh.handlers.FifoChannel(4096)) as sub:
+        print(json.dumps({"endpoints": listening_endpoints(s)}), flush=True)
+        lat = []
+        end = time.monotonic() + timeout_s
+        while len(lat) < n and time.monotonic() < end:
+            smp = sub.try_recv()
+            if smp is None:
+                continue  # spin: the arrival time is taken as soon as the sample is there
+            now = time.monotonic_ns()
+            lat.append((now - decode_snapshot(smp.payload.to_bytes()).publish_time_ns) / 1e3)
+        print(json.dumps({"latency_us": lat}), flush=True)
 
 
 def zenoh_one_way(n: int = 3000, rate_hz: float = 400.0) -> dict:
@@ -59,24 +57,23 @@ def zenoh_one_way(n: int = 3000, rate_hz: float = 400.0) -> dict:
                          text=True)
     try:
         eps = json.loads(p.stdout.readline())["endpoints"]
-        s = open_session(ZenohSettings(listen=(), connect=tuple(eps)))
-        pub = s.declare_publisher("spm-bench/snap", express=True, priority=zenoh.Priority.REAL_TIME,
-                                  congestion_control=zenoh.CongestionControl.DROP)
-        time.sleep(0.5)  # let the subscription propagate
-        snap = DynamicsSnapshot.empty()
-        snap.M[:] = np.eye(6)
-        snap.fk_converged = True
-        period = int(1e9 / rate_hz)
-        t0 = time.monotonic_ns()
-        for k in range(n + 50):
-            while time.monotonic_ns() < t0 + k * period:
-                pass
-            snap.seq = k
-            now = time.monotonic_ns()
-            snap.compute_start_ns = snap.compute_end_ns = snap.publish_time_ns = now
-            pub.put(encode(snap))
-        out = json.loads(p.stdout.readline())
-        s.close()
+        with open_session(ZenohSettings(listen=(), connect=tuple(eps))) as s, \
+                s.declare_publisher("spm-bench/snap", express=True, priority=zenoh.Priority.REAL_TIME,
+                                    congestion_control=zenoh.CongestionControl.DROP) as pub:
+            time.sleep(0.5)  # let the subscription propagate
+            snap = DynamicsSnapshot.empty()
+            snap.M[:] = np.eye(6)
+            snap.fk_converged = True
+            period = int(1e9 / rate_hz)
+            t0 = time.monotonic_ns()
+            for k in range(n + 50):
+                while time.monotonic_ns() < t0 + k * period:
+                    pass
+                snap.seq = k
+                now = time.monotonic_ns()
+                snap.compute_start_ns = snap.compute_end_ns = snap.publish_time_ns = now
+                pub.put(encode(snap))
+            out = json.loads(p.stdout.readline())
     finally:
         p.wait(30)
     lat = np.array(out["latency_us"])[100:]  # the first ones wait for the subscription to settle

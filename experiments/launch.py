@@ -15,6 +15,7 @@ the servo's per-tick record (``record.bin``/``record.npy``), ``servo.json``,
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -29,13 +30,15 @@ from pathlib import Path
 
 import numpy as np
 
+from dynamics_server.process import CONFIG_NAME as SERVER_CONFIG_NAME
 from dynamics_server.process import ServerConfig
 from dynamics_server.timing import CycleTiming, DelayModel
-from servo_loop import record as R
+from servo_loop import record as rec
 from servo_loop.process import CONFIG_NAME, ServoProcessConfig
 from servo_loop.rt import RtSettings
 from servo_loop.run_setup import RunConfig, RunSetup
-from spm_model import ParameterError
+from servo_loop import options as run_limits
+from spm_model import OptionError
 
 from . import metrics
 
@@ -66,24 +69,22 @@ class LaunchOptions(RunConfig):
         CycleTiming.parse(self.dynamics_timing, "--dynamics-timing")
         DelayModel.parse(self.publish_delay, "--publish-delay")
         DelayModel.parse(self.extra_compute, "--extra-compute")
-        if not (isinstance(self.drop_probability, (int, float)) and 0 <= self.drop_probability <= 1):
-            raise ParameterError("--drop-probability", self.drop_probability, "must be a probability in [0, 1]")
+        run_limits.check("--drop-probability", self.drop_probability)
         RtSettings(enabled=self.rt, priority=self.rt_priority, cpus=tuple(self.rt_cpus), spin_us=self.spin_us)
         if self.namespace is not None:
             from protocol.keys import validate_namespace
 
             validate_namespace(self.namespace)
         if self.auth_file is not None and not Path(self.auth_file).is_file():
-            raise ParameterError("--auth-file", self.auth_file, "must be an existing JSON file")
+            raise OptionError("--auth-file", self.auth_file, "must be an existing JSON file")
         if self.auth_file is not None:  # malformed security settings fail here, before anything starts
             from protocol.zenoh_config import secure_settings
 
             secure_settings(self.auth_file)
-        if isinstance(self.record_every, bool) or not (isinstance(self.record_every, int) and
-                                                       1 <= self.record_every <= 1000):
-            raise ParameterError("record_every", self.record_every, "must be an integer 1..1000")
-        if not (0 < self.ready_timeout_s <= 3600):
-            raise ParameterError("ready_timeout_s", self.ready_timeout_s, "must be in (0, 3600] s")
+        run_limits.check("--record-every", self.record_every, "record_every")
+        run_limits.check("--ready-timeout", self.ready_timeout_s, "ready_timeout_s")
+        run_limits.check("--stale-after", self.stale_after_ms, "stale_after_ms")
+        run_limits.check("--fallback-after", self.fallback_after_ms, "fallback_after_ms")
 
 
 class Child:
@@ -146,6 +147,17 @@ class Child:
         finally:
             self.err.close()
 
+    def __enter__(self) -> "Child":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        """Leave nothing behind: a child still running is stopped (SIGTERM, then SIGKILL), stragglers killed."""
+        if self.p.poll() is None:
+            self.signal(signal.SIGTERM)
+            self.finish(5.0)
+        self.signal(signal.SIGKILL)  # stragglers in the group (none expected)
+        self.err.close()
+
     def group_alive(self) -> bool:
         try:
             os.killpg(self.p.pid, 0)
@@ -187,42 +199,31 @@ def launch(opts: LaunchOptions, log=lambda s: print(s, file=sys.stderr), watch=N
     launch_info = {"options": {k: (v if not isinstance(v, float) or math.isfinite(v) else None)
                                for k, v in dataclasses.asdict(opts).items()},
                    "namespace": ns, "run_id": run_id, "run_dir": str(run_dir)}
-    ServerConfig(namespace=ns, timing=opts.dynamics_timing, seed=opts.seed, publish_delay=opts.publish_delay,
-                 drop_probability=opts.drop_probability, extra_compute=opts.extra_compute, run_dir=str(run_dir))
+    server_cfg = ServerConfig(namespace=ns, timing=opts.dynamics_timing, seed=opts.seed,
+                              publish_delay=opts.publish_delay, drop_probability=opts.drop_probability,
+                              extra_compute=opts.extra_compute, run_dir=str(run_dir), auth_file=opts.auth_file)
+    (run_dir / SERVER_CONFIG_NAME).write_text(server_cfg.to_json() + "\n")
     py = sys.executable
-    server_argv = [py, "-m", "dynamics_server", "--namespace", ns, "--timing", opts.dynamics_timing, "--seed",
-                   str(opts.seed), "--publish-delay", opts.publish_delay, "--drop-probability",
-                   str(opts.drop_probability), "--extra-compute", opts.extra_compute, "--run-dir", str(run_dir)]
-    if opts.auth_file:
-        server_argv += ["--auth-file", opts.auth_file]
+    server_argv = [py, "-m", "dynamics_server", "--config", str(run_dir / SERVER_CONFIG_NAME)]
     interrupted = {"sig": None}
-    old_handlers = {}
-
-    def on_signal(signum, frame):
-        interrupted["sig"] = signum
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        old_handlers[sig] = signal.signal(sig, on_signal)
-    server = servo = None
-    session = None
-    summary = None
-    try:
+    with contextlib.ExitStack() as stack:
+        _catch_signals(stack, interrupted)
         t_start = time.monotonic()
-        server = Child("dynamics_server", server_argv, run_dir)
+        server = stack.enter_context(Child("dynamics_server", server_argv, run_dir))
         ready_s = server.wait_event("ready", opts.ready_timeout_s)
         if ready_s is None:
             raise RuntimeError(f"the dynamics server did not become ready (see {run_dir}/dynamics_server.stderr)")
         servo_argv = [py, "-m", "servo_loop", "--run-dir", str(run_dir)]
         for ep in ready_s["endpoints"]:
             servo_argv += ["--connect", ep]
-        servo = Child("servo", servo_argv, run_dir)
+        servo = stack.enter_context(Child("servo", servo_argv, run_dir))
         ready_v = servo.wait_event("ready", opts.ready_timeout_s)
         if ready_v is None:
             raise RuntimeError(f"the servo did not become ready (see {run_dir}/servo.stderr)")
         launch_info["endpoints"] = {"dynamics_server": ready_s["endpoints"], "servo": ready_v["endpoints"]}
         launch_info["pids"] = {"dynamics_server": server.p.pid, "servo": servo.p.pid}
         (run_dir / "launch.json").write_text(json.dumps(launch_info, indent=1) + "\n")
-        session, control = _control_session(ns, ready_s["endpoints"] + ready_v["endpoints"], opts.auth_file)
+        session, control = _control_session(stack, ns, ready_s["endpoints"] + ready_v["endpoints"], opts.auth_file)
         if not _wait_liveliness(session, ns, timeout_s=10.0):
             raise RuntimeError("both processes announced ready but their liveliness tokens did not appear")
         log(f"spm launch: both processes ready after {time.monotonic() - t_start:.1f} s; running "
@@ -251,27 +252,28 @@ def launch(opts: LaunchOptions, log=lambda s: print(s, file=sys.stderr), watch=N
         if opts.plots and summary.get("ticks"):
             _plots(run_dir, summary, setup)
         return summary
-    finally:
-        for c in (servo, server):
-            if c is not None and c.p.poll() is None:
-                c.signal(signal.SIGTERM)
-                c.finish(5.0)
-            if c is not None:
-                c.signal(signal.SIGKILL)  # stragglers in the group (none expected)
-        if session is not None:
-            session.close()
-        for sig, h in old_handlers.items():
-            signal.signal(sig, h)
 
 
-def _control_session(ns, endpoints, auth_file):
+def _catch_signals(stack: contextlib.ExitStack, interrupted: dict) -> None:
+    """SIGINT and SIGTERM set ``interrupted["sig"]`` (the launcher then stops the servo cleanly) until ``stack`` ends."""
+
+    def on_signal(signum, frame):
+        interrupted["sig"] = signum
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        stack.callback(signal.signal, sig, signal.signal(sig, on_signal))
+
+
+def _control_session(stack: contextlib.ExitStack, ns, endpoints, auth_file):
+    """The launcher's own session to both processes and its run-control publisher, held by ``stack``."""
     import zenoh
 
     from protocol.keys import Keys
     from protocol.zenoh_config import open_session, secure_settings
 
-    s = open_session(secure_settings(auth_file, listen=(), connect=tuple(endpoints)))
-    pub = s.declare_publisher(Keys(ns).control, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
+    s = stack.enter_context(open_session(secure_settings(auth_file, listen=(), connect=tuple(endpoints))))
+    pub = stack.enter_context(s.declare_publisher(Keys(ns).control, express=True,
+                                                  congestion_control=zenoh.CongestionControl.BLOCK))
     return s, pub
 
 
@@ -281,10 +283,9 @@ def _wait_liveliness(session, ns, timeout_s: float) -> bool:
     from protocol.keys import Keys
 
     k = Keys(ns)
-    sub = session.liveliness().declare_subscriber(k.alive_any, zenoh.handlers.FifoChannel(64), history=True)
     seen = set()
     end = time.monotonic() + timeout_s
-    try:
+    with session.liveliness().declare_subscriber(k.alive_any, zenoh.handlers.FifoChannel(64), history=True) as sub:
         while time.monotonic() < end and not {k.alive_servo, k.alive_dynamics} <= seen:
             ev = sub.try_recv()
             if ev is None:
@@ -292,8 +293,6 @@ def _wait_liveliness(session, ns, timeout_s: float) -> bool:
                 continue
             if ev.kind == zenoh.SampleKind.PUT:
                 seen.add(str(ev.key_expr))
-    finally:
-        sub.undeclare()
     return {k.alive_servo, k.alive_dynamics} <= seen
 
 
@@ -330,12 +329,12 @@ def summarize_run(run_dir: Path, setup: RunSetup, opts: LaunchOptions, rc_servo,
     if not (run_dir / "record.json").exists():
         out["error"] = "the servo wrote no record"
         return out
-    cols = R.load_record(run_dir)
+    cols = rec.load_record(run_dir)
     if cols["t_s"].size == 0:
         out["error"] = "the servo's record is empty"
         return out
     applied = applied_force(cols, setup, opts)
-    s = metrics.summarize(cols, opts.controller, setup.controller_cfg.smc.s0_mps, setup.loop_cfg.period_s, applied)
+    s = metrics.summarize(cols, opts.controller, setup.controller_cfg.smc.s0_mps, setup.period_s, applied)
     new = cols["snap_new"] > 0
     s.update({
         "trajectory": setup.legs.name,
@@ -378,18 +377,16 @@ def summarize_run(run_dir: Path, setup: RunSetup, opts: LaunchOptions, rc_servo,
 
 def applied_force(cols, setup: RunSetup, opts: RunConfig) -> np.ndarray:
     """The disturbance's horizontal force on the plant's true upper body at each tick (N), (n, 2)."""
-    from hil.disturbance import disturbance_from_option
-    from hil.plant import PlantConfig
+    from hil.factory import applied_force_xy
 
-    truth = PlantConfig(payload_error=opts.payload_error).true_params(setup.model.params)
-    return disturbance_from_option(opts.disturbance).applied_force_xy(cols["t_s"], truth.upper_body().mass_kg)
+    return applied_force_xy(opts.disturbance, setup.model.params, opts.payload_error, cols["t_s"])
 
 
 def _plots(run_dir: Path, summary: dict, setup: RunSetup) -> None:
     try:
         from .plots import paper_figures, timing_figures
 
-        cols = R.load_record(run_dir)
+        cols = rec.load_record(run_dir)
         applied = applied_force(cols, setup, setup.cfg)
         paper_figures({summary["controller"]: cols}, run_dir / "plots", setup.controller_cfg.smc.s0_mps, applied)
         timing_figures(cols, run_dir / "plots", title=f"spm launch {run_dir.name}")

@@ -17,17 +17,17 @@ from pathlib import Path
 import numpy as np
 
 from servo_loop.drive import DriveState
-from spm_model import ParameterError
+from spm_model import OptionError
 
 
 def endpoints_of(run_dir: Path) -> tuple[list, str]:
     p = Path(run_dir) / "launch.json"
     if not p.is_file():
-        raise ParameterError("--run-dir", str(run_dir), "must hold the launch.json of a running spm launch")
+        raise OptionError("--run-dir", str(run_dir), "must hold the launch.json of a running spm launch")
     d = json.loads(p.read_text())
     eps = [e for v in (d.get("endpoints") or {}).values() for e in v]
     if not eps:
-        raise ParameterError("--run-dir", str(run_dir), "launch.json names no endpoints yet (still starting?)")
+        raise OptionError("--run-dir", str(run_dir), "launch.json names no endpoints yet (still starting?)")
     return eps, d["namespace"]
 
 
@@ -49,34 +49,31 @@ def monitor(endpoints, namespace, duration_s: float | None, as_json: bool, out=s
     from protocol.keys import Keys
     from protocol.zenoh_config import open_session, secure_settings
 
-    s = open_session(secure_settings(auth_file, listen=(), connect=tuple(endpoints)))
-    sub = s.declare_subscriber(Keys(namespace).telemetry, zenoh.handlers.FifoChannel(1024))
     n = bad = 0
     last = None
     t0 = time.monotonic()
     max_s = 0.0
-    try:
-        while duration_s is None or time.monotonic() - t0 < duration_s:
-            smp = sub.try_recv()
-            if smp is None:
-                time.sleep(0.01)
-                continue
-            try:
-                m = decode_telemetry(smp.payload.to_bytes())
-            except DecodeError:
-                bad += 1
-                continue
-            n += 1
-            last = m
-            max_s = max(max_s, float(np.abs(m.s).max()))
-            if not as_json and n % 5 == 0:
-                out.write("\r" + line(m))
-                out.flush()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        sub.undeclare()
-        s.close()
+    with open_session(secure_settings(auth_file, listen=(), connect=tuple(endpoints))) as s, \
+            s.declare_subscriber(Keys(namespace).telemetry, zenoh.handlers.FifoChannel(1024)) as sub:
+        try:
+            while duration_s is None or time.monotonic() - t0 < duration_s:
+                smp = sub.try_recv()
+                if smp is None:
+                    time.sleep(0.01)
+                    continue
+                try:
+                    m = decode_telemetry(smp.payload.to_bytes())
+                except DecodeError:
+                    bad += 1
+                    continue
+                n += 1
+                last = m
+                max_s = max(max_s, float(np.abs(m.s).max()))
+                if not as_json and n % 5 == 0:
+                    out.write("\r" + line(m))
+                    out.flush()
+        except KeyboardInterrupt:
+            pass
     if not as_json:
         out.write("\n")
     res = {"messages": n, "undecodable": bad, "max_abs_s": max_s}

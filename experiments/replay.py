@@ -20,7 +20,7 @@ import numpy as np
 
 from servo_loop.clock import VirtualClock
 from servo_loop.record import load_record
-from spm_model import ParameterError
+from spm_model import OptionError
 
 REPLAY_LATE_US = 200.0  # wake-ups (and writes) later than this are re-played on the virtual clock
 
@@ -54,9 +54,9 @@ class TraceSchedule:
         try:
             c = load_record(run_dir)
         except (OSError, ValueError, KeyError) as e:
-            raise ParameterError("--staleness", f"trace:{run_dir}", f"has no readable record ({e})") from None
+            raise OptionError("--staleness", f"trace:{run_dir}", f"has no readable record ({e})") from None
         if c["t_s"].size == 0:
-            raise ParameterError("--staleness", f"trace:{run_dir}", "holds an empty record")
+            raise OptionError("--staleness", f"trace:{run_dir}", "holds an empty record")
         p_ms = period_s * 1e3
         tick = c["tick"].astype(np.int64)
         new = c["snap_new"] > 0

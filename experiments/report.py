@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from spm_model import ParameterError
+from spm_model import OptionError
 
 DEFAULT_S0_MPS = 0.06  # the paper's boundary layer, unless the run's options say otherwise
 PEAK_FORCE_N = 720.0  # the drive's peak force (paper, section 2)
@@ -71,8 +71,8 @@ summary { cursor: pointer; font-weight: 600; }
 # Reading a directory
 
 
-def _bad_dir(d: Path, why: str) -> ParameterError:
-    return ParameterError("DIR", str(d), why)
+def _bad_dir(d: Path, why: str) -> OptionError:
+    return OptionError("DIR", str(d), why)
 
 
 def _read_json(path: Path, d: Path):
@@ -91,7 +91,7 @@ def _read_json_opt(path: Path):
 
 
 def detect_kind(directory) -> str:
-    """``"simulate"``, ``"launch"`` or ``"sweep"``; anything else raises ParameterError naming ``DIR``."""
+    """``"simulate"``, ``"launch"`` or ``"sweep"``; anything else raises OptionError naming ``DIR``."""
     d = Path(directory)
     if not d.is_dir():
         raise _bad_dir(d, "must be an existing run or sweep directory")
@@ -333,8 +333,8 @@ def applied_force_xy(options: dict, summary: dict, t):
     else from the summary; the mass is the default platform's upper body with the payload
     scaled by ``1 + payload_error``.
     """
-    from hil.disturbance import disturbance_from_option
-    from spm_model import default_params
+    from hil.factory import applied_force_xy as applied
+    from spm_model import ValidationError, default_params
 
     names = [n for n in (_get(options, "disturbance"), _get(summary, "disturbance")) if isinstance(n, str) and n]
     pe = _num(_get(options, "payload_error"))
@@ -342,12 +342,8 @@ def applied_force_xy(options: dict, summary: dict, t):
         pe = _num(_get(summary, "payload_error")) or 0.0
     for name in names:
         try:
-            dist = disturbance_from_option(name)
-            params = default_params()
-            if pe:
-                params = params.with_payload_scale(pe)
-            return dist.applied_force_xy(t, params.upper_body().mass_kg)
-        except Exception:  # noqa: BLE001 - an unresolvable name only drops the reference curve
+            return applied(name, default_params(), pe, t)
+        except (ValidationError, UnicodeDecodeError):  # an unresolvable name only drops the reference curve
             continue
     return None
 
@@ -740,16 +736,16 @@ def write_report(directory, out_html=None, *, replot: bool = False) -> dict:
     ``out_html`` defaults to ``DIR/report.html``; the Markdown goes beside it with the
     suffix ``.md``. ``replot`` redraws the figures even if ``plots/`` holds them. Returns
     ``{"html": path, "markdown": path, "kind": "run"|"sweep", "figures": [png paths]}``.
-    Raises ParameterError naming ``DIR`` for a directory that is neither kind and naming
+    Raises OptionError naming ``DIR`` for a directory that is neither kind and naming
     ``--out`` for an output name that does not end in ``.html``.
     """
     d = Path(directory)
     kind = detect_kind(d)
     out_html = Path(out_html) if out_html is not None else d / "report.html"
     if out_html.suffix.lower() not in (".html", ".htm"):
-        raise ParameterError("--out", str(out_html), "must be a file name ending in .html")
+        raise OptionError("--out", str(out_html), "must be a file name ending in .html")
     if out_html.is_dir():
-        raise ParameterError("--out", str(out_html), "must be a file name, not a directory")
+        raise OptionError("--out", str(out_html), "must be a file name, not a directory")
     md = out_html.with_suffix(".md")
     if kind == "sweep":
         title, blocks, figures = _sweep_report(d, replot)

@@ -18,19 +18,20 @@ from pathlib import Path
 import numpy as np
 
 from dynamics_server.compute import DynamicsComputer
+from dynamics_server.simulated_link import SimulatedLink
+from dynamics_server.timing import StalenessModel
 from hil.disturbance import disturbance_from_option
-from hil.factory import make_drive, make_truth_probe
+from hil.factory import applied_force_xy, make_drive
 from hil.plant import PlantConfig
-from servo_loop import record as R
+from hil.sim_drive import SimulatedDrive
+from protocol.link import NullLink
+from servo_loop import record as rec
 from servo_loop.clock import VirtualClock
-from servo_loop.controllers import Controller
-from servo_loop.loop import ServoLoop
-from servo_loop.run_setup import RunConfig, RunSetup
-from servo_loop.startup_dynamics import StartupDynamics
+from servo_loop.drive import Drive
+from servo_loop.run_setup import DEFAULT_DRIVE, RunConfig, RunSetup
 from spm_model import PlatformModel
 
 from . import metrics
-from .staleness import SimulatedLink, StalenessModel
 
 
 @dataclass(frozen=True)
@@ -54,25 +55,32 @@ class SimulationSetup(RunSetup):
         self.plant_cfg = PlantConfig(payload_error=opts.payload_error, amplifier_tau_s=opts.amplifier_tau_s)
         self.staleness = StalenessModel.parse(opts.staleness)
         self.use_supervisor = True
-        # the timing model is the experiment here: no server can be lost in virtual time, so the
-        # fallback (which replaces any snapshot older than 250 ms) would only hide the staleness studied
-        self.loop_cfg = dataclasses.replace(self.loop_cfg, fallback_after_ms=math.inf)
 
-    def build(self, clock=None):
-        drive = make_drive(self.model.params, self.disturbance, plant_config=self.plant_cfg)
+    def sim_drive(self) -> Drive:
+        """The drive of the run: the simulated one over this setup's plant, or the ``--drive`` factory's."""
+        if self.cfg.drive == DEFAULT_DRIVE:
+            return make_drive(self.drive_request(realtime=False), self.disturbance, self.plant_cfg)
+        return self.drive(realtime=False)
+
+    def build(self, clock=None, **loop_changes):
+        """The loop over virtual time, the simulated link and the drive; returns ``(loop, plant or None)``.
+
+        ``loop_changes``: further ``LoopOptions`` fields (a re-arm policy, say).
+        """
+        drive = self.sim_drive()
         link = self._link()
         if clock is None:
-            clock = link.trace.clock() if getattr(link, "trace", None) is not None else VirtualClock()
-        loop = ServoLoop(self.loop_cfg, drive, link, clock, Controller(self.controller_cfg), self.legs,
-                         R.MemoryRecord(self.legs.n),
-                         StartupDynamics(self.model, frozen_at_home=self.staleness.kind == "frozen"),
-                         probe=make_truth_probe(drive), compensator=self.compensator(),
-                         supervisor=self.supervisor(drive.peak_force_n) if self.use_supervisor else None)
-        return loop, drive.plant
+            clock = link.trace.clock() if isinstance(link, SimulatedLink) and link.trace is not None \
+                else VirtualClock()
+        # the timing model is the experiment here: no server can be lost in virtual time, so the
+        # fallback (which replaces any snapshot older than 250 ms) would only hide the staleness studied
+        loop = self.build_loop(clock, link, rec.MemoryRecord(self.legs.n), drive=drive, fallback_after_ms=math.inf,
+                               frozen_at_home=self.staleness.kind == "frozen",
+                               **{"supervisor": self.supervisor_limits if self.use_supervisor else None,
+                                  **loop_changes})
+        return loop, drive.plant if isinstance(drive, SimulatedDrive) else None
 
     def _link(self):
-        from servo_loop.loop import NullLink
-
         s = self.staleness
         if s.kind == "frozen":
             return NullLink()
@@ -80,8 +88,12 @@ class SimulationSetup(RunSetup):
         if s.kind == "trace":
             from .replay import TraceSchedule
 
-            trace = TraceSchedule.load(s.trace_dir, self.loop_cfg.period_s)
+            trace = TraceSchedule.load(s.trace_dir, self.period_s)
         return SimulatedLink(s, DynamicsComputer(self.model), seed=self.opts.seed, trace=trace)
+
+    def applied_force(self, t) -> np.ndarray:
+        """The disturbance's horizontal force on the plant's true upper body at times ``t`` (N), (len(t), 2)."""
+        return applied_force_xy(self.disturbance, self.model.params, self.opts.payload_error, t)
 
 
 def warm_up_kernels(setup: SimulationSetup) -> None:
@@ -103,9 +115,9 @@ def simulate(opts: RunOptions, setup: SimulationSetup | None = None, warm: bool 
     t0 = time.perf_counter()
     stats = loop.run()
     wall = time.perf_counter() - t0
-    cols = loop.rec.columns()
-    applied = setup.disturbance.applied_force_xy(cols["t_s"], plant.params.upper_body().mass_kg)
-    summary = metrics.summarize(cols, opts.controller, loop.ctl.s0_mps, setup.loop_cfg.period_s, applied)
+    cols = loop.record.columns()
+    applied = setup.applied_force(cols["t_s"])
+    summary = metrics.summarize(cols, opts.controller, loop.controller.s0_mps, setup.period_s, applied)
     summary.update({
         "trajectory": setup.legs.name,
         "disturbance": setup.disturbance.name,
@@ -115,12 +127,12 @@ def simulate(opts: RunOptions, setup: SimulationSetup | None = None, warm: bool 
         "wall_s": wall,
         "realtime_factor": setup.duration_s / wall if wall > 0 else None,
         "deadline_misses": stats.deadline_misses,
-        "reentries": loop.ctl.reentries,
+        "reentries": loop.controller.reentries,
         "snapshots_used": stats.snapshots_used,
-        "link": dict(getattr(loop.link, "counts", {})),
-        "over_travel_events": loop.drive.over_travel_events,
+        "link": loop.link.counts,
+        "over_travel_events": loop.drive.over_travel_events if isinstance(loop.drive, SimulatedDrive) else None,
         "compensation": opts.compensation,
-        "supervisor": loop.supervisor.describe() if loop.supervisor is not None else None,
+        "supervisor": loop.supervisor.verdict.describe() if loop.supervisor is not None else None,
         "stopped_reason": stats.stopped_reason,
         "update_us_p50": float(np.median(cols["update_us"])),
     })
@@ -129,7 +141,7 @@ def simulate(opts: RunOptions, setup: SimulationSetup | None = None, warm: bool 
     if opts.plot_dir:
         from .plots import paper_figures
 
-        paper_figures({opts.controller: cols}, Path(opts.plot_dir), loop.ctl.s0_mps, applied)
+        paper_figures({opts.controller: cols}, Path(opts.plot_dir), loop.controller.s0_mps, applied)
     return summary, cols
 
 
@@ -137,6 +149,6 @@ def write_run_dir(d: Path, summary: dict, cols: dict, opts: RunOptions) -> None:
     d.mkdir(parents=True, exist_ok=True)
     (d / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
     (d / "options.json").write_text(json.dumps(opts.to_dict(), indent=2) + "\n")
-    np.save(d / "record.npy", np.column_stack([cols[c] for c in R.COLUMNS]))
-    (d / "record.json").write_text(json.dumps({"columns": list(R.COLUMNS), "dtype": "<f8"}, indent=1))
-    R.write_csv(cols, d / "record.csv")
+    np.save(d / "record.npy", np.column_stack([cols[c] for c in rec.COLUMNS]))
+    (d / "record.json").write_text(json.dumps({"columns": list(rec.COLUMNS), "dtype": "<f8"}, indent=1))
+    rec.write_csv(cols, d / "record.csv")

@@ -32,13 +32,15 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
-from spm_model import ParameterError
+from spm_model import OptionError
+from spm_model.argcheck import real
 
 CONTROLLERS = ("conventional", "enhanced", "pid", "frozen")
 DEFAULT_AGES_MS = (0, 1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000)
 EXTENSION_MS = (5000, 10000)
 QUICK_AGES_MS = (0, 5, 50, 500)
 TOLERANCE_FRACTION = 0.10
+SWEEP_RUN_MAX_S = 600.0  # the longest single run of a sweep grid (s)
 ROW_KEYS = ("controller", "trajectory", "staleness_ms", "period_ms", "rms_x_mm", "rms_y_mm", "rms_z_mm",
             "max_abs_s")
 
@@ -79,37 +81,36 @@ class SweepConfig:
     def __post_init__(self):
         for c in self.controllers:
             if c not in CONTROLLERS:
-                raise ParameterError("--controllers", c, f"must be among {', '.join(CONTROLLERS)}")
+                raise OptionError("--controllers", c, f"must be among {', '.join(CONTROLLERS)}")
         if not self.controllers:
-            raise ParameterError("--controllers", self.controllers, "needs at least one controller")
+            raise OptionError("--controllers", self.controllers, "needs at least one controller")
         if not self.trajectories:
-            raise ParameterError("--trajectories", self.trajectories, "needs at least one trajectory")
+            raise OptionError("--trajectories", self.trajectories, "needs at least one trajectory")
         if not self.disturbances:
-            raise ParameterError("--disturbances", self.disturbances, "needs at least one disturbance")
+            raise OptionError("--disturbances", self.disturbances, "needs at least one disturbance")
         if not self.compensations:
-            raise ParameterError("--compensation", self.compensations, "needs at least one compensation mode")
+            raise OptionError("--compensation", self.compensations, "needs at least one compensation mode")
         for pe in self.payload_errors:
             if isinstance(pe, bool) or not (isinstance(pe, (int, float)) and math.isfinite(pe) and -0.5 <= pe <= 1.0):
-                raise ParameterError("--payload-errors", pe, "payload errors must be fractions in [-0.5, 1.0]")
+                raise OptionError("--payload-errors", pe, "payload errors must be fractions in [-0.5, 1.0]")
         for a in (*self.ages_ms, *self.uniform_ages_ms, *self.periods_ms):
             if not (isinstance(a, (int, float)) and math.isfinite(a) and a >= 0):
-                raise ParameterError("--ages", a, "ages and periods must be numbers of ms >= 0")
+                raise OptionError("--ages", a, "ages and periods must be numbers of ms >= 0")
         if 0 not in self.ages_ms:
-            raise ParameterError("--ages", self.ages_ms, "must include 0 (the reference of the tolerance)")
+            raise OptionError("--ages", self.ages_ms, "must include 0 (the reference of the tolerance)")
         from servo_loop.compensation import MODES
 
         for m in self.compensations:
             if m not in MODES:
-                raise ParameterError("--compensation", m, f"must be among {', '.join(MODES)}")
-        if not (isinstance(self.duration_s, (int, float)) and 0 < self.duration_s <= 600):
-            raise ParameterError("--duration", self.duration_s, "must be in (0, 600] s")
-        from .staleness import StalenessModel
+                raise OptionError("--compensation", m, f"must be among {', '.join(MODES)}")
+        real("--duration", self.duration_s, 0.0, SWEEP_RUN_MAX_S, lo_open=True, unit="s", what="a number of seconds")
+        from dynamics_server.timing import StalenessModel
 
         for tr in self.traces:
             try:
                 StalenessModel.parse(f"trace:{tr}")
-            except ParameterError as e:
-                raise ParameterError("--trace", tr, e.allowed) from None
+            except OptionError as e:
+                raise OptionError("--trace", tr, e.allowed) from None
 
 
 def quick_config() -> SweepConfig:

@@ -10,7 +10,7 @@ Signs. (22.a) is a force applied to the centroid. (22.b) is a base motion; the b
 acceleration ``xddot_b`` acts on every body as the d'Alembert force ``-m xddot_b``. With the
 printed ``x_b = -0.385 sin(0.86 pi t) - ...`` that force on the 64 kg payload is
 ``-180 sin(0.86 pi t) - ...``: the magnitudes of (22.a), opposite in sign. The y amplitude
-printed as 2.11 m is taken as 0.211 m (2.11 m would be ~1500 N; see PAPER_NOTES); the
+printed as 2.11 m is taken as 0.211 m (2.11 m would be ~1500 N, against the 150 N of (22.a)); the
 fourth amplitude, 0.048 m, gives 92 N where (22.a) says 80 N, and is kept as printed.
 """
 
@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from spm_model import ParameterError
+from spm_model import OptionError
 
 N_CHANNELS = 9
 CSV_HEADER = ("t", "fx", "fy", "fz", "mx", "my", "mz", "abx", "aby", "abz")
@@ -108,19 +108,19 @@ def csv_disturbance(path: str | Path) -> Disturbance:
     p = Path(path)
     opt = "--disturbance"
     if not p.is_file():
-        raise ParameterError(opt, str(p), "must be forces, base-motion, none or an existing CSV file")
+        raise OptionError(opt, str(p), "must be forces, base-motion, none or an existing CSV file")
     with p.open(newline="") as f:
         rows = list(csv.reader(f))
     if not rows or tuple(h.strip() for h in rows[0]) != CSV_HEADER:
-        raise ParameterError(opt, str(p), f"header must be {','.join(CSV_HEADER)}")
+        raise OptionError(opt, str(p), f"header must be {','.join(CSV_HEADER)}")
     try:
         a = np.array([[float(c) for c in r] for r in rows[1:] if r], dtype=float)
     except ValueError:
-        raise ParameterError(opt, str(p), "rows must hold 10 numbers") from None
+        raise OptionError(opt, str(p), "rows must hold 10 numbers") from None
     if a.ndim != 2 or a.shape[1] != 10 or a.shape[0] < 2 or not np.all(np.isfinite(a)):
-        raise ParameterError(opt, str(p), "needs at least two rows of 10 finite numbers")
+        raise OptionError(opt, str(p), "needs at least two rows of 10 finite numbers")
     if np.any(np.diff(a[:, 0]) <= 0):
-        raise ParameterError(opt, str(p), "times must strictly increase")
+        raise OptionError(opt, str(p), "times must strictly increase")
     return Disturbance(p.name, table_t=a[:, 0], table_v=a[:, 1:])
 
 

@@ -1,11 +1,15 @@
-"""Build the simulated drive from run options: the plant truth, its disturbance, the drive.
+"""Build the simulated drive from a drive request: the plant truth, its disturbance, the drive.
 
-``make_drive(params, disturbance="forces", payload_error=0.0, amplifier_tau_s=0.0)`` is also
-the drive factory the real-time servo names (``--drive hil.factory:make_drive``).
+``make_drive(request)`` is the default drive factory (``--drive simulated``, i.e.
+``hil.factory:make_drive``): a ``servo_loop.drive.DriveRequest`` in, a ``SimulatedDrive`` over a
+plant whose truth is the request's nominal parameters changed as its options say.
 """
 
 from __future__ import annotations
 
+import numpy as np
+
+from servo_loop.drive import DriveRequest
 from spm_model import PlatformParams
 
 from .disturbance import Disturbance, disturbance_from_option
@@ -13,26 +17,28 @@ from .plant import Plant, PlantConfig
 from .sim_drive import SimulatedDrive
 
 
-def make_drive(params: PlatformParams, disturbance: str | Disturbance = "forces", payload_error: float = 0.0,
-               amplifier_tau_s: float = 0.0, plant_config: PlantConfig | None = None,
-               **plant_options) -> SimulatedDrive:
-    """The simulated drive over a plant whose truth is ``params`` changed as the options say."""
+def make_drive(request: DriveRequest, disturbance: Disturbance | None = None,
+               plant_config: PlantConfig | None = None) -> SimulatedDrive:
+    """The simulated drive for ``request``.
+
+    ``disturbance`` and ``plant_config`` override what the request's ``disturbance``,
+    ``payload_error`` and ``amplifier_tau_s`` would build (``spm simulate`` builds them once for
+    its summary and passes them here).
+    """
     cfg = plant_config if plant_config is not None else PlantConfig(
-        payload_error=payload_error, amplifier_tau_s=amplifier_tau_s, **plant_options)
+        payload_error=request.payload_error, amplifier_tau_s=request.amplifier_tau_s)
+    dist = disturbance if disturbance is not None else disturbance_from_option(request.disturbance)
+    return SimulatedDrive(Plant(request.params, cfg, dist))
+
+
+def applied_force_xy(disturbance: Disturbance | str, nominal: PlatformParams, payload_error: float, t) -> np.ndarray:
+    """The disturbance's horizontal force on a run's true upper body at times ``t`` (s): (len(t), 2), N.
+
+    The centroid force of (22.a) plus ``-m a_b`` of a base motion on the upper body whose
+    payload is ``(1 + payload_error)`` times the nominal one: the reference the enhanced SMC's
+    disturbance estimate is judged against (Fig. 7). The one place this force is computed
+    (``spm simulate``, ``spm launch`` and the reports call it).
+    """
     dist = disturbance if isinstance(disturbance, Disturbance) else disturbance_from_option(disturbance)
-    return SimulatedDrive(Plant(params, cfg, dist))
-
-
-def make_truth_probe(drive: SimulatedDrive):
-    """A record probe that fills the truth columns (true pose, legs, disturbance) of each row."""
-    from servo_loop import record as R
-
-    pose_sl, legs_sl, dist_sl = R.block("pose_true"), R.block("l_true"), R.block("dist_")
-    plant = drive.plant
-
-    def probe(row):
-        row[pose_sl] = plant.pose
-        row[legs_sl] = drive.true_lengths
-        row[dist_sl] = plant.dist
-
-    return probe
+    truth = PlantConfig(payload_error=payload_error).true_params(nominal)
+    return dist.applied_force_xy(t, truth.upper_body().mass_kg)

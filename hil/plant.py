@@ -36,9 +36,12 @@ BRAKED, TORQUE, QUICK_STOP = 0, 1, 2
 QS_STILL_MPS, QS_STILL_S = 0.005, 0.005  # the quick stop brakes once every leg rests below 5 mm/s for 5 ms
 FLAG_OVER_TRAVEL, FLAG_NUMERIC, FLAG_STOPPED = 1, 2, 4
 
-_W_DIST, _W_GV, _W_U, _W_LEN, _W_LD, _W_JDN, _W_R, _W_ARMS, _W_UNITS = 0, 9, 12, 18, 24, 30, 36, 45, 63
-_W_J, _W_H, _W_Y, _W_D, _W_PR, _W_SCR = 81, 117, 153, 159, 165, 171
-PLANT_WORK = 207
+_W, PLANT_WORK = L.work_offsets(("dist", 9), ("gv", 3), ("u", 6), ("len", 6), ("ld", 6), ("jdn", 6), ("R", 9),
+                                ("arms", 18), ("units", 18), ("J", 36), ("H", 36), ("y", 6), ("d", 6), ("pr", 6),
+                                ("scr", 36))
+_W_DIST, _W_GV, _W_U, _W_LEN, _W_LD, _W_JDN = _W["dist"], _W["gv"], _W["u"], _W["len"], _W["ld"], _W["jdn"]
+_W_R, _W_ARMS, _W_UNITS, _W_J, _W_H = _W["R"], _W["arms"], _W["units"], _W["J"], _W["H"]
+_W_Y, _W_D, _W_PR, _W_SCR = _W["y"], _W["d"], _W["pr"], _W["scr"]
 HARD_STOP_SWEEPS = 6
 
 
@@ -120,15 +123,15 @@ class PlantConfig:
     coulomb_friction_n: float | None = None  # None: the actuator's value (plant truth)
     amplifier_tau_s: float = 0.0  # first-order current-loop lag; 0 disables it
     dac_bits: int = 12  # +-peak force over 2^bits levels (a 12-bit DAC: 0.35 N per step)
-    max_substep_s: float = 1e-3  # RK4 at 1 ms matches 0.1 ms substeps to 1e-4 (tests/test_plant.py)
+    max_substep_s: float = 1e-3  # RK4 at 1 ms matches 0.1 ms substeps to 1e-4 (tests/unit/test_plant.py)
     quick_stop_decel_mps2: float = 8.0  # the drive's quick-stop ramp: 0.3 m/s stops in 37 ms and 6 mm
     quick_stop_gain_nspm: float = 4000.0  # the drive's velocity-loop gain during a quick stop
     quick_stop_integral_npm: float = 8.0e4  # its integral gain (finds the holding force), N/m
     quick_stop_timeout_s: float = 2.5  # brakes engage at the latest this long after the quick stop began
     # The drive's communication watchdog: no new command for this long and it faults, ramps the legs
-    # down (its fault reaction) and brakes. Real drives use 10-100 ms; this VM stalls 50-150 ms a few
-    # times a minute, and the plant shows 200 ms of a held force costing ~5 mm, 500 ms a crash into
-    # the end stops, hence 250 ms. 0 disables it.
+    # down (its fault reaction) and brakes. Real drives use 10-100 ms; the shared VMs this project
+    # runs on stall for up to ~150 ms now and then (docs/architecture.md), and in this plant 200 ms
+    # of a held force costs ~5 mm, 500 ms a crash into the end stops: hence 250 ms. 0 disables it.
     watchdog_s: float = 0.25
 
     def __post_init__(self):

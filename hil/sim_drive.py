@@ -10,7 +10,8 @@ stop) removes torque, brakes and latches until ``FAULT_RESET``. The encoders are
 
 The plant runs on the time the caller passes (``now_ns``): virtual time in ``spm simulate``,
 the real clock in the real-time servo, so a stall of the machine acts on the plant as a
-stall would on real hardware. Fault injection hooks are for tests.
+stall would on real hardware. ``truth()`` offers the plant's true state (``PlantTruth``) for the
+error metrics. Fault injection hooks are for tests.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import numpy as np
 from numba import njit
 
 from servo_loop.drive import (Cia402StateMachine, Drive, DriveCommand, DriveState, EncoderSample, FaultCode,
-                              Status)
+                              PlantTruth, Status)
 
 from .plant import BRAKED, FLAG_NUMERIC, FLAG_OVER_TRAVEL, FLAG_STOPPED, QUICK_STOP, TORQUE, Plant
 
@@ -64,6 +65,20 @@ def clip_and_quantize(force, peak, step, out):
             f = np.round(f / step) * step
         out[j] = f
     return limited
+
+
+class SimulatedTruth(PlantTruth):
+    """The simulated plant's true pose, leg lengths and disturbance at the drive's last read."""
+
+    def __init__(self, drive: "SimulatedDrive"):
+        self._plant = drive.plant
+        self._lengths = drive.true_lengths
+
+    def fill(self, pose_out: np.ndarray, legs_out: np.ndarray, disturbance_out: np.ndarray) -> bool:
+        pose_out[:] = self._plant.pose
+        legs_out[:] = self._lengths
+        disturbance_out[:] = self._plant.dist
+        return True
 
 
 class SimulatedDrive(Drive):
@@ -240,6 +255,24 @@ class SimulatedDrive(Drive):
     @property
     def fault_code(self) -> FaultCode:
         return self._sm.fault_code
+
+    def warm_up(self) -> None:
+        """Run every kernel of the per-tick calls once on a throw-away drive over a copy of this plant's setup."""
+        p = self.plant
+        twin = SimulatedDrive(Plant(p.nominal, p.config, p.disturbance))
+        s = EncoderSample()
+        twin.open(0)
+        twin.enable(0)
+        for i in range(1, 4):
+            twin.prepare(i * 1_000_000)
+            twin.read(i * 1_000_000 + 1000, s)
+            twin.write(np.zeros(6), i * 1_000_000 + 2000)
+        twin.truth().fill(np.zeros(6), np.zeros(6), np.zeros(9))
+        twin.close(4_000_000)
+
+    def truth(self) -> SimulatedTruth:
+        """The plant's truth (the simulated drive always knows it)."""
+        return SimulatedTruth(self)
 
     # ---------------------------------------------------------------- fault injection (tests)
     def inject_fault(self, now_ns: int, code: FaultCode = FaultCode.INJECTED) -> None:

@@ -8,12 +8,14 @@ order; their shapes are implied by the schema.
 Decoding is strict and total: every problem with a payload raises ``DecodeError`` (a
 ``ValueError``) whose ``reason`` is one of ``DECODE_REASONS`` and whose message names the
 field; no other exception escapes a decoder. The size limit is checked before any unpacking.
-Encoding validates the message against the same rules and raises ``EncodeError`` (also a
-``ValueError``, with the same reason codes) so that a sender never emits what a receiver
-would reject.
+Encoding converts each field to its wire form and then applies the very same rules
+(``_check_wire`` over the one table ``_SPECS``), raising ``EncodeError`` (also a
+``ValueError``, with the same reason codes), so that a sender never emits what a receiver
+would reject. ``decode_snapshot_into`` fills a preallocated snapshot without allocating any
+numpy array (the servo's gate uses it for every received snapshot).
 
 Call ``warm_up()`` once at start-up, before any real-time loop: it compiles (or loads from
-numba's cache) the SPD check so the first real decode does not pay for it.
+numba's cache) the finiteness and SPD checks so the first real decode does not pay for it.
 """
 
 from __future__ import annotations
@@ -22,11 +24,14 @@ import dataclasses
 import math
 import operator
 import sys
+import threading
 from typing import Any, TypeVar
 
 import msgpack
 import numpy as np
+from numba import njit
 
+from spm_model.errors import SpmError
 from spm_model.linalg import is_symmetric_positive_definite
 
 from .messages import (COMMANDS, CONTROLLER_MAX_CHARS, DRIVE_STATE_MAX, DRIVE_STATUS_MAX, DYNAMICS_STATUSES,
@@ -34,9 +39,9 @@ from .messages import (COMMANDS, CONTROLLER_MAX_CHARS, DRIVE_STATE_MAX, DRIVE_ST
                        SUPERVISOR_MAX_CHARS, DynamicsSnapshot, RunControl, ServoState, Telemetry)
 
 __all__ = [
-    "DECODE_REASONS", "DecodeError", "EncodeError", "MAX_PAYLOAD_BYTES", "SPD_REL_TOL", "decode", "decode_any",
-    "decode_control", "decode_servo_state", "decode_snapshot", "decode_snapshot_into", "decode_telemetry",
-    "encode", "warm_up",
+    "DECODE_REASONS", "CodecError", "DecodeError", "EncodeError", "MAX_PAYLOAD_BYTES", "SPD_REL_TOL", "decode",
+    "decode_any", "decode_control", "decode_servo_state", "decode_snapshot", "decode_snapshot_into",
+    "decode_telemetry", "encode", "warm_up",
 ]
 
 #: The closed set of ``DecodeError.reason`` / ``EncodeError.reason`` codes.
@@ -68,7 +73,18 @@ _F8 = np.dtype(np.float64)
 _INT, _F64, _BOOL, _STR, _ENUM, _ARR, _COUNTS = range(7)
 
 
-class DecodeError(ValueError):
+class CodecError(SpmError, ValueError):
+    """A message broke the schema: the reason (a counter key), the schema, the field, and what was wrong."""
+
+    def __init__(self, reason: str, schema: str, field: str | None, detail: str):
+        self.reason = reason
+        self.schema = schema
+        self.field = field
+        where = f"{schema}.{field}" if field else schema
+        super().__init__(f"{where}: {detail} [{reason}]")
+
+
+class DecodeError(CodecError):
     """A payload was rejected.
 
     Attributes
@@ -81,23 +97,9 @@ class DecodeError(ValueError):
         The schema the decoder expected.
     """
 
-    def __init__(self, reason: str, schema: str, field: str | None, detail: str):
-        self.reason = reason
-        self.schema = schema
-        self.field = field
-        where = f"{schema}.{field}" if field else schema
-        super().__init__(f"{where}: {detail} [{reason}]")
 
-
-class EncodeError(ValueError):
+class EncodeError(CodecError):
     """A message could not be encoded because it breaks the schema; same attributes as ``DecodeError``."""
-
-    def __init__(self, reason: str, schema: str, field: str | None, detail: str):
-        self.reason = reason
-        self.schema = schema
-        self.field = field
-        where = f"{schema}.{field}" if field else schema
-        super().__init__(f"{where}: {detail} [{reason}]")
 
 
 class _Spec:
@@ -141,6 +143,17 @@ def _as_f8(b: bytes) -> np.ndarray:
     return a if _LITTLE else a.astype(_F8)
 
 
+_LOCAL = threading.local()
+
+
+def _scratch_6x6() -> np.ndarray:
+    """This thread's (6, 6) work matrix for the SPD check, allocated once per thread."""
+    w = getattr(_LOCAL, "w6", None)
+    if w is None:
+        w = _LOCAL.w6 = np.empty((6, 6))
+    return w
+
+
 def _snapshot_post(values: dict, fail) -> None:
     """Cross-field checks of a snapshot: server timestamps ordered, M symmetric positive definite.
 
@@ -149,7 +162,7 @@ def _snapshot_post(values: dict, fail) -> None:
     if not values["compute_start_ns"] <= values["compute_end_ns"] <= values["publish_time_ns"]:
         fail("bad_value", "compute_start_ns", "need compute_start_ns <= compute_end_ns <= publish_time_ns")
     M = _as_f8(values["M"]).reshape(6, 6)
-    if not is_symmetric_positive_definite(M, np.empty((6, 6)), SPD_REL_TOL):
+    if not is_symmetric_positive_definite(M, _scratch_6x6(), SPD_REL_TOL):
         fail("not_spd", "M", f"M is not symmetric positive definite (relative asymmetry tol {SPD_REL_TOL:g})")
 
 
@@ -192,6 +205,73 @@ _SNAPSHOT_ARRAY_LAYOUT = tuple((attr, key, shape, np.empty(shape).strides)
 
 
 # ---------------------------------------------------------------------------------------------
+# the rules: one table (``_SPECS``) applied by ``_check_wire`` to the wire values of either direction
+
+
+@njit(cache=True, nogil=True)
+def _all_finite(a) -> bool:
+    """Every element finite (no NaN, no inf); allocation-free, for the decoder's arrays."""
+    for i in range(a.size):
+        if not (abs(a[i]) < np.inf):
+            return False
+    return True
+
+
+def _check_wire(spec: _Spec, values: dict, fail) -> None:
+    """Check wire values (``attr -> value`` as msgpack carries it: arrays as ``bytes``) against ``spec``.
+
+    The one place the field rules live: the decoder calls it on what it unpacked, the encoder
+    on what it is about to pack, so a sender never emits what a receiver would reject.
+    """
+    for attr, key, kind, a, b in spec.fields:
+        x = values[attr]
+        t = type(x)
+        if kind == _ARR:
+            if t is not bytes:
+                fail("wrong_type", attr, f"expected bin (float64 array), got {t.__name__}")
+            if len(x) != b:
+                fail("wrong_shape", attr, f"{len(x)} bytes, expected {b} for shape {a}")
+        elif kind == _INT:
+            if t is not int:
+                fail("wrong_type", attr, f"expected int, got {t.__name__}")
+            if not a <= x <= b:
+                fail("bad_value", attr, f"{x} outside [{a}, {b}]")
+        elif kind == _F64:
+            if t is not float:
+                fail("wrong_type", attr, f"expected float, got {t.__name__}")
+            if not math.isfinite(x):
+                fail("non_finite", attr, f"{x!r} is not finite")
+            if a is not None and x < a:
+                fail("bad_value", attr, f"{x!r} < {a}")
+        elif kind == _STR or kind == _ENUM:
+            if t is not str:
+                fail("wrong_type", attr, f"expected str, got {t.__name__}")
+            if kind == _STR:
+                if len(x) > a:
+                    fail("bad_value", attr, f"{len(x)} characters, at most {a} allowed")
+            elif x not in a:
+                fail("bad_value", attr, f"{x[:40]!r} is not one of {sorted(a)}")
+        elif kind == _BOOL:
+            if t is not bool:
+                fail("wrong_type", attr, f"expected bool, got {t.__name__}")
+        else:  # _COUNTS
+            if t is not dict:
+                fail("wrong_type", attr, f"expected map str -> int, got {t.__name__}")
+            if len(x) > REJECTED_MAX_ENTRIES:
+                fail("bad_value", attr, f"{len(x)} entries, at most {REJECTED_MAX_ENTRIES} allowed")
+            for k, c in x.items():
+                if type(k) is not str or type(c) is not int:
+                    fail("wrong_type", attr, "keys must be str and values int")
+                if len(k) > REJECTED_KEY_MAX_CHARS or not 0 <= c <= _U64_MAX:
+                    fail("bad_value", attr, f"entry {k[:40]!r}: key too long or count outside uint64")
+    for attr, _, _ in spec.arrays:
+        if not _all_finite(_as_f8(values[attr])):
+            fail("non_finite", attr, "contains NaN or infinity")
+    if spec.post is not None:
+        spec.post(values, fail)
+
+
+# ---------------------------------------------------------------------------------------------
 # decoding
 
 
@@ -212,7 +292,7 @@ def _unpack(data, max_bytes: int, schema: str) -> dict:
 
 
 def _parse(data, spec: _Spec) -> dict:
-    """Validate a payload against ``spec``; returns attr -> value, arrays still as raw bytes."""
+    """Validate a payload against ``spec``; returns attr -> value in field order, arrays still as raw bytes."""
     schema = spec.schema
     obj = _unpack(data, spec.max_bytes, schema)
 
@@ -232,64 +312,9 @@ def _parse(data, spec: _Spec) -> dict:
             fail("unknown_field", None, f"unknown key {extra[0]!r}")
         missing = sorted(spec.key_to_attr[k] for k in keys - obj.keys())
         fail("missing_field", missing[0], "missing")
-
-    out = {}
-    bins = []
-    for attr, key, kind, a, b in spec.fields:
-        x = obj[key]
-        t = type(x)
-        if kind == _ARR:
-            if t is not bytes:
-                fail("wrong_type", attr, f"expected bin (float64 array), got {t.__name__}")
-            if len(x) != b:
-                fail("wrong_shape", attr, f"{len(x)} bytes, expected {b} for shape {a}")
-            bins.append(x)
-            out[attr] = x
-        elif kind == _INT:
-            if t is not int:
-                fail("wrong_type", attr, f"expected int, got {t.__name__}")
-            if not a <= x <= b:
-                fail("bad_value", attr, f"{x} outside [{a}, {b}]")
-            out[attr] = x
-        elif kind == _F64:
-            if t is not float:
-                fail("wrong_type", attr, f"expected float, got {t.__name__}")
-            if not math.isfinite(x):
-                fail("non_finite", attr, f"{x!r} is not finite")
-            if a is not None and x < a:
-                fail("bad_value", attr, f"{x!r} < {a}")
-            out[attr] = x
-        elif kind == _STR or kind == _ENUM:
-            if t is not str:
-                fail("wrong_type", attr, f"expected str, got {t.__name__}")
-            if kind == _STR:
-                if len(x) > a:
-                    fail("bad_value", attr, f"{len(x)} characters, at most {a} allowed")
-            elif x not in a:
-                fail("bad_value", attr, f"{x[:40]!r} is not one of {sorted(a)}")
-            out[attr] = x
-        elif kind == _BOOL:
-            if t is not bool:
-                fail("wrong_type", attr, f"expected bool, got {t.__name__}")
-            out[attr] = x
-        else:  # _COUNTS
-            if t is not dict:
-                fail("wrong_type", attr, f"expected map str -> int, got {t.__name__}")
-            if len(x) > REJECTED_MAX_ENTRIES:
-                fail("bad_value", attr, f"{len(x)} entries, at most {REJECTED_MAX_ENTRIES} allowed")
-            for k, c in x.items():
-                if type(k) is not str or type(c) is not int:
-                    fail("wrong_type", attr, "keys must be str and values int")
-                if len(k) > REJECTED_KEY_MAX_CHARS or not 0 <= c <= _U64_MAX:
-                    fail("bad_value", attr, f"entry {k[:40]!r}: key too long or count outside uint64")
-            out[attr] = x
-    if bins and not np.isfinite(_as_f8(b"".join(bins))).all():
-        for attr, key, _ in spec.arrays:
-            if not np.isfinite(_as_f8(obj[key])).all():
-                fail("non_finite", attr, "contains NaN or infinity")
-    if spec.post is not None:
-        spec.post(out, fail)
-    return out
+    values = {attr: obj[key] for attr, key, _, _, _ in spec.fields}
+    _check_wire(spec, values, fail)
+    return values
 
 
 _C = TypeVar("_C")
@@ -418,69 +443,55 @@ def decode_snapshot_into(data: bytes, out: DynamicsSnapshot) -> DynamicsSnapshot
 # encoding
 
 
-def _encode_value(x, attr, kind, a, b, fail):
+def _to_wire(x, attr, kind, a, fail):
+    """A message attribute in its wire form (int, float, bytes, ...); the rules are checked afterwards.
+
+    Accepts what callers naturally hold: numpy integers and floats, array-likes of real numbers
+    (converted to little-endian float64 of the schema's shape), an int for a float field.
+    """
     if kind == _ARR:
         if type(x) is np.ndarray and x.dtype == _F8LE and x.shape == a and x.flags.c_contiguous:
-            arr = x
-        else:
-            try:
-                src = np.asarray(x)
-            except (TypeError, ValueError) as e:
-                fail("wrong_type", attr, f"not convertible to a float64 array ({e})")
-            if src.dtype.kind not in "iuf":
-                fail("wrong_type", attr, f"expected real numbers, got dtype {src.dtype}")
-            arr = np.ascontiguousarray(src, dtype=_F8LE)
-            if arr.shape != a:
-                fail("wrong_shape", attr, f"shape {arr.shape}, expected {a}")
-        return arr
+            return x.tobytes()
+        try:
+            src = np.asarray(x)
+        except (TypeError, ValueError) as e:
+            fail("wrong_type", attr, f"not convertible to a float64 array ({e})")
+        if src.dtype.kind not in "iuf":
+            fail("wrong_type", attr, f"expected real numbers, got dtype {src.dtype}")
+        arr = np.ascontiguousarray(src, dtype=_F8LE)
+        if arr.shape != a:
+            fail("wrong_shape", attr, f"shape {arr.shape}, expected {a}")
+        return arr.tobytes()
     if kind == _INT:
+        if type(x) is int:
+            return x
         if isinstance(x, (bool, np.bool_)):
             fail("wrong_type", attr, "expected int, got bool")
         try:
-            x = operator.index(x)
+            return operator.index(x)
         except TypeError:
             fail("wrong_type", attr, f"expected int, got {type(x).__name__}")
-        if not a <= x <= b:
-            fail("bad_value", attr, f"{x} outside [{a}, {b}]")
-        return x
     if kind == _F64:
+        if type(x) is float:
+            return x
         if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, float, np.integer, np.floating)):
             fail("wrong_type", attr, f"expected a real number, got {type(x).__name__}")
-        x = float(x)
-        if not math.isfinite(x):
-            fail("non_finite", attr, f"{x!r} is not finite")
-        if a is not None and x < a:
-            fail("bad_value", attr, f"{x!r} < {a}")
-        return x
+        return float(x)
     if kind == _BOOL:
         if not isinstance(x, (bool, np.bool_)):
             fail("wrong_type", attr, f"expected bool, got {type(x).__name__}")
         return bool(x)
-    if kind == _STR or kind == _ENUM:
-        if type(x) is not str:
-            fail("wrong_type", attr, f"expected str, got {type(x).__name__}")
-        if kind == _STR and len(x) > a:
-            fail("bad_value", attr, f"{len(x)} characters, at most {a} allowed")
-        if kind == _ENUM and x not in a:
-            fail("bad_value", attr, f"{x[:40]!r} is not one of {sorted(a)}")
-        return x
-    # _COUNTS
-    if not isinstance(x, dict):
-        fail("wrong_type", attr, f"expected dict[str, int], got {type(x).__name__}")
-    if len(x) > REJECTED_MAX_ENTRIES:
-        fail("bad_value", attr, f"{len(x)} entries, at most {REJECTED_MAX_ENTRIES} allowed")
-    d = {}
-    for k, c in x.items():
-        if type(k) is not str or isinstance(c, (bool, np.bool_)):
-            fail("wrong_type", attr, "keys must be str and values int")
-        try:
-            c = operator.index(c)
-        except TypeError:
-            fail("wrong_type", attr, "keys must be str and values int")
-        if len(k) > REJECTED_KEY_MAX_CHARS or not 0 <= c <= _U64_MAX:
-            fail("bad_value", attr, f"entry {k[:40]!r}: key too long or count outside uint64")
-        d[k] = c
-    return d
+    if kind == _COUNTS and isinstance(x, dict):
+        d = {}
+        for k, c in x.items():
+            if isinstance(c, (bool, np.bool_)):
+                fail("wrong_type", attr, "keys must be str and values int")
+            try:
+                d[k] = operator.index(c)
+            except TypeError:
+                fail("wrong_type", attr, "keys must be str and values int")
+        return d
+    return x  # strings, enums and anything else: the rules judge them as they are
 
 
 def encode(msg) -> bytes:
@@ -500,7 +511,7 @@ def encode(msg) -> bytes:
     Raises
     ------
     EncodeError
-        If the message breaks the schema (same reason codes as ``DecodeError``).
+        If the message breaks the schema (same rules and reason codes as ``DecodeError``).
     TypeError
         If ``msg`` is not a protocol message.
     """
@@ -512,33 +523,11 @@ def encode(msg) -> bytes:
     def fail(reason, field, detail):
         raise EncodeError(reason, schema, field, detail)
 
+    values = {attr: _to_wire(getattr(msg, attr), attr, kind, a, fail) for attr, key, kind, a, b in spec.fields}
+    _check_wire(spec, values, fail)
     d: dict[str, Any] = {"schema": schema, "v": spec.version}
-    values = {}
-    bins = []
-    for attr, key, kind, a, b in spec.fields:
-        x = getattr(msg, attr)
-        t = type(x)
-        # fast paths for the common exact types; everything else goes through _encode_value
-        if kind == _ARR and t is np.ndarray and x.dtype == _F8LE and x.shape == a and x.flags.c_contiguous:
-            v = x.tobytes()
-            bins.append(v)
-        elif kind == _INT and t is int and a <= x <= b:
-            v = x
-        elif kind == _F64 and t is float and math.isfinite(x) and (a is None or x >= a):
-            v = x
-        else:
-            v = _encode_value(x, attr, kind, a, b, fail)
-            if kind == _ARR:
-                v = v.tobytes()
-                bins.append(v)
-        d[key] = v
-        values[attr] = v
-    if bins and not np.isfinite(_as_f8(b"".join(bins))).all():
-        for attr, key, _ in spec.arrays:
-            if not np.isfinite(_as_f8(d[key])).all():
-                fail("non_finite", attr, "contains NaN or infinity")
-    if spec.post is not None:
-        spec.post(values, fail)
+    for attr, key, _, _, _ in spec.fields:
+        d[key] = values[attr]
     payload = msgpack.packb(d, use_bin_type=True)
     if len(payload) > spec.max_bytes:  # unreachable with the string bounds above; kept as a guard
         fail("too_large", None, f"{len(payload)} bytes exceed the limit of {spec.max_bytes}")
@@ -559,7 +548,7 @@ class ServoStateEncoder:
     The servo's state comes from integer encoder counts and a finite filter, so the general
     encoder's type dispatch is skipped; shapes, dtypes and finiteness are still checked (one
     ``isfinite`` over both arrays), and a state that fails them goes through ``encode`` to get
-    its ``EncodeError``. ``tests/test_protocol_codec.py`` checks byte equality with ``encode``.
+    its ``EncodeError``. ``tests/unit/test_protocol_codec.py`` checks byte equality with ``encode``.
     """
 
     __slots__ = ("_packer", "_d", "_spec")

@@ -2,12 +2,14 @@
 
 The servo passes every received payload to ``SnapshotGate.offer``; it returns the snapshot to
 use or ``None``, never raises, and counts every outcome, so that
-``accepted + sum(counts.values()) == offered`` always holds.
+``accepted + sum(counts.values()) == offered`` always holds. Nothing is allocated per
+payload: it is decoded into one of two preallocated snapshots (``decode_snapshot_into``), the
+scratch one; an accepted snapshot becomes the current one and the other the next scratch.
 """
 
 from __future__ import annotations
 
-from .codec import DECODE_REASONS, DecodeError, decode_snapshot, warm_up
+from .codec import DECODE_REASONS, DecodeError, decode_snapshot_into, warm_up
 from .messages import DynamicsSnapshot
 
 #: Rejection reasons of the gate itself, after a successful decode.
@@ -50,7 +52,8 @@ class SnapshotGate:
         Message of the last rejection, for logs.
     """
 
-    __slots__ = ("run_id", "future_tolerance_ns", "counts", "accepted", "last_seq", "last_error")
+    __slots__ = ("run_id", "future_tolerance_ns", "counts", "accepted", "last_seq", "last_error", "_buffers",
+                 "_scratch")
 
     def __init__(self, run_id: int, future_tolerance_ns: int = DEFAULT_FUTURE_TOLERANCE_NS):
         if isinstance(run_id, bool) or not isinstance(run_id, int) or not 0 <= run_id < 2**64:
@@ -64,7 +67,13 @@ class SnapshotGate:
         self.accepted = 0
         self.last_seq: int | None = None
         self.last_error: str | None = None
+        self._buffers = (DynamicsSnapshot.empty(), DynamicsSnapshot.empty())
+        self._scratch = 0  # index of the buffer the next payload is decoded into
         warm_up()
+
+    def forget_sequence(self) -> None:
+        """Forget the last accepted sequence number (the server left: a restarted one starts a new sequence)."""
+        self.last_seq = None
 
     @property
     def offered(self) -> int:
@@ -94,11 +103,13 @@ class SnapshotGate:
         Returns
         -------
         DynamicsSnapshot or None
-            The snapshot if accepted (a new object each time), else ``None``.
+            The snapshot if accepted, else ``None``. It is one of the gate's two buffers: valid
+            until the next accepted offer, so a caller copies what it keeps.
         """
         try:
+            snap = self._buffers[self._scratch]
             try:
-                snap = decode_snapshot(data)
+                decode_snapshot_into(data, snap)
             except DecodeError as e:
                 self._reject(e.reason, str(e))
                 return None
@@ -118,6 +129,7 @@ class SnapshotGate:
                 return None
             self.last_seq = snap.seq
             self.accepted += 1
+            self._scratch ^= 1  # this one is now the current snapshot; decode the next into the other
             return snap
         except Exception as e:  # noqa: BLE001 - the gate must never raise into the 1 ms loop
             self._reject("internal", f"{type(e).__name__}: {e}")

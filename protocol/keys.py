@@ -9,7 +9,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from spm_model import ParameterError
+from spm_model import OptionError
 
 DEFAULT_NAMESPACE = "spm"
 NAMESPACE_MAX_CHARS = 100
@@ -35,16 +35,16 @@ def validate_namespace(namespace: str) -> str:
 
     Raises
     ------
-    spm_model.ParameterError
+    spm_model.OptionError
         Named ``"namespace"``, when it is not a string, is empty or too long, or contains a
         wildcard or any other character outside the allowed set.
     """
     if not isinstance(namespace, str):
-        raise ParameterError("namespace", namespace, "must be a string")
+        raise OptionError("namespace", namespace, "must be a string")
     if not namespace or len(namespace) > NAMESPACE_MAX_CHARS:
-        raise ParameterError("namespace", namespace, f"must have 1..{NAMESPACE_MAX_CHARS} characters")
+        raise OptionError("namespace", namespace, f"must have 1..{NAMESPACE_MAX_CHARS} characters")
     if not _NAMESPACE_RE.fullmatch(namespace):
-        raise ParameterError("namespace", namespace,
+        raise OptionError("namespace", namespace,
                              "must be '/'-separated non-empty chunks of letters, digits, '_', '-', '.' "
                              "(no wildcards '*' or '$', no '?', '#', '@', no empty chunks)")
     return namespace
@@ -57,7 +57,7 @@ class Keys:
     Attributes
     ----------
     namespace : str
-        Validated with ``validate_namespace`` (``spm_model.ParameterError`` if invalid).
+        Validated with ``validate_namespace`` (``spm_model.OptionError`` if invalid).
 
     Examples
     --------

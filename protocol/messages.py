@@ -20,6 +20,8 @@ from typing import ClassVar
 
 import numpy as np
 
+from spm_model.data import DynamicsData, copy_terms
+
 #: CiA-402 state codes fit one byte; the status word with fault bits fits 32 bits.
 DRIVE_STATE_MAX = 255
 DRIVE_STATUS_MAX = 2**32 - 1
@@ -161,6 +163,26 @@ class DynamicsSnapshot:
         ``M`` is the identity so the empty snapshot itself is encodable.
         """
         return cls(0, 0, 0, 0, 0, 0, 0, _z(6), _z(6), 0, 0.0, False, np.eye(6), _z(6), _z(6), _z(6, 6), "")
+
+    def set_terms(self, data: DynamicsData) -> "DynamicsSnapshot":
+        """Copy the dynamics terms and the forward kinematics' outcome from ``data`` into this snapshot, in place.
+
+        The one way a snapshot is filled from the server's computation (the dynamics server
+        process and the simulated link both use it); identifiers and times are the caller's.
+        """
+        copy_terms(self, data)
+        self.fk_iterations = int(data.fk_iterations)
+        self.fk_residual_m = float(data.fk_residual_m)
+        self.fk_converged = bool(data.fk_converged)
+        return self
+
+    def copy(self) -> "DynamicsSnapshot":
+        """A new, independent copy (a delayed publish holds one; never inside the servo's loop)."""
+        out = DynamicsSnapshot.empty()
+        for f in ("run_id", "seq", "state_seq", "state_sample_time_ns", "compute_start_ns", "compute_end_ns",
+                  "publish_time_ns", "server_id"):
+            setattr(out, f, getattr(self, f))
+        return out.set_terms(self)
 
 
 @dataclass(slots=True, eq=False)

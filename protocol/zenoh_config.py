@@ -30,7 +30,7 @@ from typing import Mapping
 
 import zenoh
 
-from spm_model import ParameterError
+from spm_model import OptionError
 
 __all__ = [
     "DEFAULT_LISTEN", "PROTOCOLS", "EndpointDiscoveryError", "TlsSettings", "UserPassword", "ZenohSettings",
@@ -81,27 +81,27 @@ def parse_endpoint(endpoint: str, *, name: str = "endpoint", listen: bool = True
 
     Raises
     ------
-    spm_model.ParameterError
+    spm_model.OptionError
         For an unknown protocol, a malformed host or port, a suffix, or a multicast address.
     """
     if not isinstance(endpoint, str):
-        raise ParameterError(name, endpoint, "must be a string '<proto>/<host>:<port>'")
+        raise OptionError(name, endpoint, "must be a string '<proto>/<host>:<port>'")
     if "?" in endpoint or "#" in endpoint:
-        raise ParameterError(name, endpoint, "no '?metadata' or '#config' suffixes are allowed")
+        raise OptionError(name, endpoint, "no '?metadata' or '#config' suffixes are allowed")
     proto, sep, addr = endpoint.partition("/")
     if not sep or proto not in PROTOCOLS:
-        raise ParameterError(name, endpoint, f"protocol must be one of {PROTOCOLS} ('<proto>/<host>:<port>')")
+        raise OptionError(name, endpoint, f"protocol must be one of {PROTOCOLS} ('<proto>/<host>:<port>')")
     host, sep, port_s = addr.rpartition(":")
     if not sep or not port_s.isdigit() or len(port_s) > 5:
-        raise ParameterError(name, endpoint, "address must be '<host>:<port>' with a decimal port")
+        raise OptionError(name, endpoint, "address must be '<host>:<port>' with a decimal port")
     port = int(port_s)
     if not (0 if listen else 1) <= port <= 65535:
-        raise ParameterError(name, endpoint, "port must be in 1..65535 (0, OS-assigned, only for listening)")
+        raise OptionError(name, endpoint, "port must be in 1..65535 (0, OS-assigned, only for listening)")
     if host.startswith("[") and host.endswith("]"):
         try:
             ip = ipaddress.IPv6Address(host[1:-1])
         except ValueError:
-            raise ParameterError(name, endpoint, "malformed IPv6 address") from None
+            raise OptionError(name, endpoint, "malformed IPv6 address") from None
         host = host[1:-1]
     else:
         try:
@@ -109,9 +109,9 @@ def parse_endpoint(endpoint: str, *, name: str = "endpoint", listen: bool = True
         except ValueError:
             ip = None
             if not _HOSTNAME_RE.fullmatch(host) or host.replace(".", "").isdigit():
-                raise ParameterError(name, endpoint, "host must be an IPv4 address, [IPv6] or a hostname") from None
+                raise OptionError(name, endpoint, "host must be an IPv4 address, [IPv6] or a hostname") from None
     if ip is not None and ip.is_multicast:
-        raise ParameterError(name, endpoint, "multicast addresses are not allowed as endpoints")
+        raise OptionError(name, endpoint, "multicast addresses are not allowed as endpoints")
     return proto, host, port
 
 
@@ -122,7 +122,7 @@ def is_loopback_endpoint(endpoint: str) -> bool:
     """
     try:
         _, host, _ = parse_endpoint(endpoint)
-    except ParameterError:
+    except OptionError:
         return False
     if host.lower() == "localhost":
         return True
@@ -138,7 +138,7 @@ def is_loopback_endpoint(endpoint: str) -> bool:
 
 def _nonempty_str(name: str, value, limit: int = 4096) -> str:
     if not isinstance(value, str) or not value or len(value) > limit or "\n" in value or "\0" in value:
-        raise ParameterError(name, value, f"must be a non-empty single-line string of at most {limit} characters")
+        raise OptionError(name, value, f"must be a non-empty single-line string of at most {limit} characters")
     return value
 
 
@@ -169,10 +169,10 @@ class UserPassword:
 
     def __post_init__(self):
         if not isinstance(self.user, str) or not _USER_RE.fullmatch(self.user):
-            raise ParameterError("auth.user", self.user, "must be 1..64 characters of [A-Za-z0-9_.@-]")
+            raise OptionError("auth.user", self.user, "must be 1..64 characters of [A-Za-z0-9_.@-]")
         if not isinstance(self.password, str) or not self.password or "\n" in self.password \
                 or "\r" in self.password or len(self.password) > 256:
-            raise ParameterError("auth.password", "<hidden>",
+            raise OptionError("auth.password", "<hidden>",
                                  "must be a non-empty single line of at most 256 characters")
         if self.dictionary_file is not None:
             _nonempty_str("auth.dictionary_file", self.dictionary_file)
@@ -205,14 +205,14 @@ class TlsSettings:
     def __post_init__(self):
         _nonempty_str("tls.root_ca_certificate", self.root_ca_certificate)
         if (self.certificate is None) != (self.private_key is None):
-            raise ParameterError("tls.certificate", self.certificate, "certificate and private_key go together")
+            raise OptionError("tls.certificate", self.certificate, "certificate and private_key go together")
         if self.certificate is not None:
             _nonempty_str("tls.certificate", self.certificate)
             _nonempty_str("tls.private_key", self.private_key)
         if not isinstance(self.mutual, bool) or not isinstance(self.verify_name_on_connect, bool):
-            raise ParameterError("tls.mutual", self.mutual, "mutual and verify_name_on_connect must be bool")
+            raise OptionError("tls.mutual", self.mutual, "mutual and verify_name_on_connect must be bool")
         if self.mutual and self.certificate is None:
-            raise ParameterError("tls.certificate", None, "mutual TLS needs this node's certificate and private_key")
+            raise OptionError("tls.certificate", None, "mutual TLS needs this node's certificate and private_key")
 
 
 @dataclass(frozen=True)
@@ -269,41 +269,41 @@ class ZenohSettings:
 
     def __post_init__(self):
         if self.mode not in MODES:
-            raise ParameterError("mode", self.mode, f"must be one of {MODES}")
+            raise OptionError("mode", self.mode, f"must be one of {MODES}")
         for name in ("allow_remote", "multicast_scouting", "gossip", "admin_space", "require_connect"):
             if not isinstance(getattr(self, name), bool):
-                raise ParameterError(name, getattr(self, name), "must be bool")
+                raise OptionError(name, getattr(self, name), "must be bool")
         listen = self.listen
         if listen is None:
             listen = DEFAULT_LISTEN if self.mode == "peer" else ()
         for name, eps in (("listen", listen), ("connect", self.connect)):
             if isinstance(eps, str) or not isinstance(eps, (tuple, list)):
-                raise ParameterError(name, eps, "must be a tuple of endpoint strings")
+                raise OptionError(name, eps, "must be a tuple of endpoint strings")
             if len(eps) > 16 or len(set(eps)) != len(eps):
-                raise ParameterError(name, eps, "at most 16 distinct endpoints")
+                raise OptionError(name, eps, "at most 16 distinct endpoints")
         object.__setattr__(self, "listen", tuple(listen))
         object.__setattr__(self, "connect", tuple(self.connect))
         if self.mode == "client":
             if self.listen:
-                raise ParameterError("listen", self.listen, "a client does not listen; leave it empty")
+                raise OptionError("listen", self.listen, "a client does not listen; leave it empty")
             if not self.connect:
-                raise ParameterError("connect", self.connect, "a client needs at least one endpoint to connect to")
+                raise OptionError("connect", self.connect, "a client needs at least one endpoint to connect to")
         for name, eps, is_listen in (("listen", self.listen, True), ("connect", self.connect, False)):
             for ep in eps:
                 proto, _, _ = parse_endpoint(ep, name=name, listen=is_listen)
                 if not self.allow_remote and not is_loopback_endpoint(ep):
-                    raise ParameterError(name, ep, "must be on a loopback address (127.0.0.0/8, [::1], localhost) "
+                    raise OptionError(name, ep, "must be on a loopback address (127.0.0.0/8, [::1], localhost) "
                                                    "unless allow_remote=True")
                 if self.tls is None and proto in _SECURE_PROTOCOLS:
-                    raise ParameterError(name, ep, f"{proto}/ endpoints need tls=TlsSettings(...)")
+                    raise OptionError(name, ep, f"{proto}/ endpoints need tls=TlsSettings(...)")
                 if self.tls is not None and proto not in _SECURE_PROTOCOLS:
-                    raise ParameterError(name, ep, "with TLS configured every endpoint must be tls/ or quic/")
+                    raise OptionError(name, ep, "with TLS configured every endpoint must be tls/ or quic/")
                 if self.tls is not None and is_listen and self.tls.certificate is None:
-                    raise ParameterError("tls.certificate", None,
+                    raise OptionError("tls.certificate", None,
                                          "listening on TLS needs a certificate and private_key")
         if self.multicast_scouting:
             if not self.allow_remote:
-                raise ParameterError("multicast_scouting", True, "sends to a multicast group: needs allow_remote=True")
+                raise OptionError("multicast_scouting", True, "sends to a multicast group: needs allow_remote=True")
             host, sep, port = str(self.multicast_address).rpartition(":")
             try:
                 ok = bool(sep) and port.isdigit() and 0 < int(port) < 65536 and \
@@ -311,23 +311,19 @@ class ZenohSettings:
             except ValueError:
                 ok = False
             if not ok:
-                raise ParameterError("multicast_address", self.multicast_address, "must be '<multicast ip>:<port>'")
+                raise OptionError("multicast_address", self.multicast_address, "must be '<multicast ip>:<port>'")
             if self.multicast_interface != "auto" and not _IFACE_RE.fullmatch(str(self.multicast_interface)):
-                raise ParameterError("multicast_interface", self.multicast_interface, "'auto' or an interface name")
+                raise OptionError("multicast_interface", self.multicast_interface, "'auto' or an interface name")
         if self.gossip and not self.allow_remote:
-            raise ParameterError("gossip", True, "gossip may connect to advertised non-loopback locators: "
+            raise OptionError("gossip", True, "gossip may connect to advertised non-loopback locators: "
                                                  "needs allow_remote=True")
         if self.auth is not None and not isinstance(self.auth, UserPassword):
-            raise ParameterError("auth", self.auth, "must be a UserPassword or None")
+            raise OptionError("auth", self.auth, "must be a UserPassword or None")
         if self.tls is not None and not isinstance(self.tls, TlsSettings):
-            raise ParameterError("tls", self.tls, "must be a TlsSettings or None")
+            raise OptionError("tls", self.tls, "must be a TlsSettings or None")
         if isinstance(self.connect_timeout_ms, bool) or not isinstance(self.connect_timeout_ms, int) \
                 or not 0 < self.connect_timeout_ms <= 600_000:
-            raise ParameterError("connect_timeout_ms", self.connect_timeout_ms, "must be an int in 1..600000 (ms)")
-
-    def with_connect(self, *endpoints: str) -> "ZenohSettings":
-        """A copy that connects to ``endpoints`` (e.g. another process's ``listening_endpoints``)."""
-        return dataclasses.replace(self, connect=tuple(endpoints))
+            raise OptionError("connect_timeout_ms", self.connect_timeout_ms, "must be an int in 1..600000 (ms)")
 
 
 def write_usrpwd_dictionary(path: str | os.PathLike, credentials: Mapping[str, str]) -> str:
@@ -346,7 +342,7 @@ def write_usrpwd_dictionary(path: str | os.PathLike, credentials: Mapping[str, s
         The path, for ``UserPassword(dictionary_file=...)``.
     """
     if not credentials:
-        raise ParameterError("credentials", {}, "at least one user")
+        raise OptionError("credentials", {}, "at least one user")
     lines = []
     for user, password in credentials.items():
         UserPassword(user, password)
@@ -364,7 +360,7 @@ def write_usrpwd_dictionary(path: str | os.PathLike, credentials: Mapping[str, s
 
 def _require_file(name: str, path: str) -> None:
     if not os.path.isfile(path):
-        raise ParameterError(name, path, "file not found")
+        raise OptionError(name, path, "file not found")
 
 
 def build_config(settings: ZenohSettings | None = None) -> zenoh.Config:
@@ -375,7 +371,7 @@ def build_config(settings: ZenohSettings | None = None) -> zenoh.Config:
 
     Raises
     ------
-    spm_model.ParameterError
+    spm_model.OptionError
         If a certificate, key or dictionary file does not exist.
     """
     s = settings if settings is not None else ZenohSettings()
@@ -539,7 +535,7 @@ def open_session(settings: ZenohSettings | None = None) -> zenoh.Session:
 
     Raises
     ------
-    spm_model.ParameterError
+    spm_model.OptionError
         If the settings are invalid or a file they name is missing.
     RuntimeError
         If the built configuration breaks the rules (a bug in this module).
@@ -620,14 +616,14 @@ def security_from_file(path: str | os.PathLike | None) -> tuple[UserPassword | N
     try:
         d = json.loads(p.read_text())
     except (OSError, ValueError) as e:
-        raise ParameterError("--auth-file", str(path), f"must be a readable JSON file ({e})") from None
+        raise OptionError("--auth-file", str(path), f"must be a readable JSON file ({e})") from None
     if not isinstance(d, dict) or not set(d) <= {"usrpwd", "tls"}:
-        raise ParameterError("--auth-file", str(path), "must be a JSON object with 'usrpwd' and/or 'tls'")
+        raise OptionError("--auth-file", str(path), "must be a JSON object with 'usrpwd' and/or 'tls'")
     try:
         auth = UserPassword(**d["usrpwd"]) if "usrpwd" in d else None
         tls = TlsSettings(**d["tls"]) if "tls" in d else None
     except TypeError as e:
-        raise ParameterError("--auth-file", str(path), f"has unknown or missing fields ({e})") from None
+        raise OptionError("--auth-file", str(path), f"has unknown or missing fields ({e})") from None
     return auth, tls
 
 
@@ -641,7 +637,7 @@ def secure_settings(path: str | os.PathLike | None, **fields) -> ZenohSettings:
 
     Raises
     ------
-    spm_model.ParameterError
+    spm_model.OptionError
         For an unreadable or malformed file, and for user/password authentication without a
         ``dictionary_file`` on a session that listens: zenoh would then refuse every incoming
         link, even with the right password.
@@ -660,7 +656,7 @@ def secure_settings(path: str | os.PathLike | None, **fields) -> ZenohSettings:
                      for e in eps)
 
     if auth is not None and auth.dictionary_file is None and listen:
-        raise ParameterError("--auth-file", str(path), "usrpwd needs a dictionary_file on a session that listens "
+        raise OptionError("--auth-file", str(path), "usrpwd needs a dictionary_file on a session that listens "
                                                        "(zenoh refuses every incoming link without one)")
     return ZenohSettings(**{**fields, "auth": auth, "tls": tls, "listen": conv(listen),
                             "connect": conv(fields.get("connect", ()))})

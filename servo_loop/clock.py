@@ -10,9 +10,28 @@ from __future__ import annotations
 
 import os
 import time
+from abc import ABC, abstractmethod
 
 
-class VirtualClock:
+class Clock(ABC):
+    """The loop's time seam: ``now_ns``, ``sleep_until`` an absolute deadline, and when a tick's write happens."""
+
+    realtime: bool  # True: CLOCK_MONOTONIC, the loop's work takes real time; False: virtual time
+
+    @abstractmethod
+    def now_ns(self) -> int:
+        """The current time (ns)."""
+
+    @abstractmethod
+    def sleep_until(self, deadline_ns: int) -> int:
+        """Wait until ``deadline_ns`` (or later: a stall); returns the wake-up time (ns)."""
+
+    @abstractmethod
+    def write_time_ns(self, k: int, wake_ns: int) -> int:
+        """The time at which tick ``k``, woken at ``wake_ns``, writes the drive (ns)."""
+
+
+class VirtualClock(Clock):
     """Deterministic time: ``sleep_until`` returns the deadline (plus any injected stall)."""
 
     realtime = False
@@ -30,6 +49,11 @@ class VirtualClock:
         as it did. The clock itself does not advance: the next wake-up is replayed as recorded.
         """
         return self.write_delays.get(k, 0)
+
+    def write_time_ns(self, k: int, wake_ns: int) -> int:
+        """In virtual time a tick's work takes no time: it writes at its wake-up (plus a replayed delay)."""
+        d = self.write_delays.get(k, 0)
+        return wake_ns + d if d else wake_ns
 
     def now_ns(self) -> int:
         return self._t
@@ -55,15 +79,15 @@ class VirtualClock:
         self._t += int(dt_ns)
 
 
-# Measured on this VM (``spm bench``): any sleep before a tick makes that tick's Python code
-# 4-5x slower (read 64 us instead of 14, the whole tick 110 us instead of 29), as if the idle
-# vCPU came back with cold caches. Spinning the whole period (yielding to other threads) keeps
-# the tick at ~30-50 us, at the price of one busy core. Machines without this effect can
-# sleep most of the period: ``--spin-us 150`` (and under ``--rt`` it sleeps: see ``servo_loop.rt``).
-DEFAULT_SPIN_US = 1e9  # no sleep at all: spin (and yield) the whole period
+# No sleep at all by default: spin (and yield) the whole period. On the shared VMs this project
+# was measured on, a sleep before a tick made that tick's Python several times slower, as if the
+# idle vCPU came back with cold caches (the figures and their dates: docs/architecture.md, "What
+# this machine taught the design"). Machines without this effect can sleep most of the period:
+# ``--spin-us 150`` (and under ``--rt`` it sleeps: see ``servo_loop.rt``).
+DEFAULT_SPIN_US = 1e9
 
 
-class RealClock:
+class RealClock(Clock):
     """CLOCK_MONOTONIC with sleep-then-spin waits on absolute deadlines.
 
     ``spin_us``: how long before the deadline the sleep ends and the spin begins. While
@@ -79,8 +103,11 @@ class RealClock:
             yield_spin = os.environ.get("SPM_SPIN_YIELD", "1") != "0"
         self.yield_spin = yield_spin
 
-    @staticmethod
-    def now_ns() -> int:
+    def now_ns(self) -> int:
+        return time.monotonic_ns()
+
+    def write_time_ns(self, k: int, wake_ns: int) -> int:
+        """The write happens now, after the tick's read and update took real time."""
         return time.monotonic_ns()
 
     def sleep_until(self, deadline_ns: int) -> int:

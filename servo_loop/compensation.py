@@ -19,16 +19,20 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from spm_model import ParameterError
-from spm_model import dynamics as dyn
+from spm_model import DynamicsData
+from spm_model import dynamics as spm_dynamics
 from spm_model import kinematics as kin
+from spm_model.argcheck import one_of
+from spm_model.layout import work_offsets
 from spm_model.linalg import lu_factor, lu_solve
 
 MODES = ("none", "velocity", "pose")
 _NONE, _VELOCITY, _POSE = 0, 1, 2
 
-_W_A, _W_TW, _W_D, _W_PC, _W_PR, _W_R, _W_ARMS, _W_UNITS, _W_LS, _W_J = 0, 36, 42, 48, 54, 60, 69, 87, 105, 111
-WORK = 147
+_W, WORK = work_offsets(("A", 36), ("tw", 6), ("d", 6), ("pc", 6), ("pr", 6), ("R", 9), ("arms", 18),
+                        ("units", 18), ("ls", 6), ("J", 36))
+_W_A, _W_TW, _W_D, _W_PC, _W_PR = _W["A"], _W["tw"], _W["d"], _W["pc"], _W["pr"]
+_W_R, _W_ARMS, _W_UNITS, _W_LS, _W_J = _W["R"], _W["arms"], _W["units"], _W["ls"], _W["J"]
 
 
 @njit(cache=True, nogil=True)
@@ -67,7 +71,7 @@ def compensate(mode, model, pose_s, J_s, M_s, V_s, G_s, l_now, ld_now, gvec, M, 
         if lu_factor(A, piv) < 1e-12:
             return False
     lu_solve(A, piv, ld_now, tw)  # the current twist
-    rc = dyn.joint_space_dynamics(model, pc, tw, gvec, M, V, G, Jc, dyn_work, piv)
+    rc = spm_dynamics.joint_space_dynamics(model, pc, tw, gvec, M, V, G, Jc, dyn_work, piv)
     if rc > 0.0 and mode == _POSE:
         return True
     for a in range(6):  # velocity mode (only V replaced), or a failure (everything restored)
@@ -80,26 +84,24 @@ def compensate(mode, model, pose_s, J_s, M_s, V_s, G_s, l_now, ld_now, gvec, M, 
 
 
 class Compensator:
-    """Preallocated outputs and work of ``compensate``; ``apply`` returns the ``(M, V, G)`` to use."""
+    """Preallocated output terms and work of ``compensate``; ``apply`` returns the terms to use."""
 
     def __init__(self, mode: str, model_vector: np.ndarray, gvec: np.ndarray):
-        if mode not in MODES:
-            raise ParameterError("--compensation", mode, f"must be one of {', '.join(MODES)}")
+        one_of("--compensation", mode, MODES)
         self.mode = mode
         self.code = MODES.index(mode)
         self.model = model_vector
         self.gvec = np.asarray(gvec, dtype=float)
-        self.M = np.zeros((6, 6))
-        self.V = np.zeros(6)
-        self.G = np.zeros(6)
+        self.out = DynamicsData()  # M, V, G corrected (pose, twist and J stay those of the snapshot)
         self.work = np.zeros(WORK)
-        self.dyn_work = np.zeros(dyn.DYN_WORK_SIZE)
+        self.dyn_work = np.zeros(spm_dynamics.DYN_WORK_SIZE)
         self.piv = np.zeros(6, dtype=np.int64)
         self.failures = 0
 
-    def apply(self, d, l_now, ld_now):
-        """``d``: the ``ActiveDynamics`` in use."""
-        if not compensate(self.code, self.model, d.pose, d.J, d.M, d.V, d.G, l_now, ld_now, self.gvec, self.M, self.V,
-                          self.G, self.work, self.dyn_work, self.piv):
+    def apply(self, snap: DynamicsData, l_now: np.ndarray, ld_now: np.ndarray) -> DynamicsData:
+        """The terms of ``snap`` (the stale ones in use) corrected with the current legs and rates."""
+        o = self.out
+        if not compensate(self.code, self.model, snap.pose, snap.J, snap.M, snap.V, snap.G, l_now, ld_now, self.gvec,
+                          o.M, o.V, o.G, self.work, self.dyn_work, self.piv):
             self.failures += 1
-        return self.M, self.V, self.G
+        return o

@@ -1,6 +1,6 @@
 """Joint-space controllers of the servo: conventional SMC, enhanced SMC (perturbation estimation), PID.
 
-The paper's section 2, in the notation of ``../shared/PAPER_NOTES.md``:
+The paper's section 2, in its notation (``docs/reproduction.md`` sets our readings beside the paper's claims):
 
 * sliding function with reaching-phase alleviation, eq. (4)-(5):
   ``s = edot + lambda e - g(t)``, ``g(t) = (edot(0) + lambda e(0)) exp(-phi t)`` so ``s(0) = 0``;
@@ -20,7 +20,7 @@ exp(-phi (t - t_r))``, so ``s(t_r) = 0`` again and the error is brought back alo
 smooth path the paper uses for the initial error, with the leg rate continuous, instead of a
 reaching phase from far outside the boundary layer. The estimator's integral is kept. Measured
 in simulation (90 ms stall at t = 6.1 s of the paper's run): without it the catch-up reaches
-0.53 m/s and overshoots into the soft limit; see ``tests/test_faults.py``. ``inf`` turns it off.
+0.53 m/s and overshoots into the soft limit; see ``tests/unit/test_faults.py``. ``inf`` turns it off.
 
 ``M``, ``V``, ``G`` come from the latest dynamics snapshot, however old. The integrals use the
 measured elapsed time ``dt_s`` of each tick. Everything is one numba kernel over preallocated
@@ -35,12 +35,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from spm_model import ParameterError
+from spm_model import OptionError, ParameterError
 
 CONVENTIONAL, ENHANCED, PID = 0, 1, 2
 KINDS = {"conventional": CONVENTIONAL, "enhanced": ENHANCED, "pid": PID}
 
-# rows of the gains matrix (9, 6)
+# rows of the gains matrix (N_GAINS, 6) = (10, 6)
 G_LAMBDA, G_S0, G_K, G_KP, G_H, G_PHI, G_PID_P, G_PID_I, G_PID_D, G_REENTRY = range(10)
 N_GAINS = 10
 # state vector layout: init flag, sigma (6), g0 (6), PID integral (6), t0 of g (s), re-entries
@@ -100,7 +100,7 @@ class ControllerConfig:
 
     def __post_init__(self):
         if self.kind not in KINDS:
-            raise ParameterError("--controller", self.kind, f"must be one of {', '.join(KINDS)}")
+            raise OptionError("--controller", self.kind, f"must be one of {', '.join(KINDS)}")
 
     def gains(self) -> np.ndarray:
         g = np.zeros((N_GAINS, 6))

@@ -9,20 +9,27 @@ Six actuator axes behind one interface:
 * ``command(cmd, now_ns)`` drives the power state machine, modelled on CiA 402
   (IEC 61800-7-201): switch-on disabled, ready to switch on, switched on, operation enabled,
   quick stop active, fault reaction active, fault;
-* ``enable``, ``disable``, ``quick_stop``, ``fault_reset`` are the usual command sequences.
+* ``enable``, ``disable``, ``quick_stop``, ``fault_reset`` are the usual command sequences;
+* ``truth()`` optionally offers the plant's true state (:class:`PlantTruth`; simulated plants);
+* a drive is built by a factory ``make(request: DriveRequest) -> Drive``, named on the command
+  line as ``--drive module:callable`` (``servo_loop.run_setup.DRIVES`` lists the built-in names).
 
 Nothing here raises inside the loop: every per-tick call returns status bits, and faults
 latch in the ``FAULT`` state until a ``FAULT_RESET``. ``docs/writing_a_drive.md`` explains
 how to put a real EtherCAT/CANopen CiA 402 drive or an analog amplifier behind it;
-``tests/test_drive_conformance.py`` is the suite every drive must pass.
+``tests/unit/test_drive_conformance.py`` is the suite every drive must pass.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
 from enum import IntEnum, IntFlag
+from typing import Mapping
 
 import numpy as np
+
+from spm_model import PlatformParams
 
 N_AXES = 6
 ENABLE_TIMEOUT_S = 1.0  # how long a caller waits for OPERATION_ENABLED after ``enable``
@@ -180,6 +187,47 @@ class EncoderSample:
         self.sample_time_ns = 0  # when the encoders were latched, on the servo's clock
 
 
+class PlantTruth(ABC):
+    """Optional capability of a drive with a simulated plant behind it: the plant's true state.
+
+    The servo's error metrics compare the *true* pose with the command; only a simulated or
+    hardware-in-the-loop plant knows it. A drive offers it through :meth:`Drive.truth`, which
+    real hardware leaves at ``None``; a drive whose plant runs in another process (a drive
+    node) can offer it too, from whatever channel that process writes.
+    """
+
+    @abstractmethod
+    def fill(self, pose_out: np.ndarray, legs_out: np.ndarray, disturbance_out: np.ndarray) -> bool:
+        """The truth at the sample the last ``read`` returned, written in place; False if unknown for it.
+
+        ``pose_out`` (6,) m and rad, absolute, base frame; ``legs_out`` (6,) true leg lengths, m;
+        ``disturbance_out`` (9,): the external wrench at the centroid (N, N m) and the base's
+        acceleration (m/s^2), as ``hil.disturbance`` defines the channels. Called once per tick,
+        after the write; must not block, allocate or raise.
+        """
+
+
+@dataclass(frozen=True)
+class DriveRequest:
+    """What a drive factory (``--drive module:callable``) is given to build one drive.
+
+    A factory is any callable ``make(request: DriveRequest) -> Drive``. The simulated drive's
+    is ``hil.factory:make_drive``; a real drive's factory reads what it needs from ``options``
+    (its ``--drive-option KEY=VALUE`` settings: bus, channel, node ids) and the platform's
+    nominal ``params`` (metres per count, peak force), and ignores the plant settings.
+    """
+
+    params: PlatformParams  # the nominal platform: metres per count, peak force, stroke, home
+    disturbance: str = "forces"  # the plant's disturbance (simulated plants only)
+    payload_error: float = 0.0  # the plant's payload is (1 + this) x nominal (simulated plants only)
+    amplifier_tau_s: float = 0.0  # first-order amplifier lag of the simulated plant, s
+    seed: int = 0
+    realtime: bool = True  # False: virtual time (spm simulate)
+    run_dir: str | None = None  # where the drive may write its own records
+    period_ns: int = 1_000_000  # the servo's period
+    options: Mapping[str, str] = field(default_factory=dict)  # drive-specific --drive-option KEY=VALUE
+
+
 class Drive(ABC):
     """Six force-controlled linear actuators with encoders.
 
@@ -242,6 +290,17 @@ class Drive(ABC):
     def status_word(self) -> int:
         """Compact status for telemetry: ``state | fault_code << 8``."""
         return int(self.state) | int(self.fault_code) << 8
+
+    def warm_up(self) -> None:
+        """Compile or load whatever the per-tick calls need, before the loop starts, without touching hardware.
+
+        Called once, on a drive that is not open. The default does nothing; the simulated drive
+        runs its plant's kernels on a throw-away copy.
+        """
+
+    def truth(self) -> PlantTruth | None:
+        """The plant's truth, if this drive can report it (simulated and HIL drives); None for real hardware."""
+        return None
 
     # ---------------------------------------------------------------- command sequences
     def enable(self, now_ns: int) -> Status:

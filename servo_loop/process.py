@@ -6,19 +6,29 @@ and the drive its configuration names (default the simulated drive over the HIL 
 the real elapsed time). The only process entry point of the servo: it alone touches zenoh,
 files, signals and clocks.
 
-Sequence: build and validate everything from ``servo_config.json`` (or exit 2), compile and
-warm every kernel, open the session (loopback only by default), declare the liveliness token,
-print one JSON line ``{"event": "ready", ...}``, wait for the launcher's ``start`` (or, with
-``--autostart``, for the dynamics server's liveliness), apply the opt-in real-time settings,
-run, then disable the drive, close the record, write ``servo.json`` and exit 0. SIGINT and
-SIGTERM stop the loop at the next tick, with the same clean shutdown.
+Four steps, each a function:
+
+1. :func:`build`: everything validated from ``servo_config.json`` (or exit 2) and every kernel
+   compiled and warmed, before anything is opened;
+2. :func:`wait_for_start`: the session open (loopback only by default), the liveliness token
+   declared, one JSON line ``{"event": "ready", ...}`` printed, then the launcher's ``start``
+   awaited (or, with ``autostart``, the dynamics server's liveliness);
+3. :func:`run_loop`: the opt-in real-time settings applied, the loop run, the drive disabled
+   and the record closed; run-control messages are taken off the wire and decoded here, in
+   the shell, every ``CONTROL_EVERY`` ticks (never inside telemetry);
+4. :func:`summarise`: ``servo.json`` written, ``{"event": "done", ...}`` printed.
+
+Sessions, publishers, subscribers and the record are held in one ``ExitStack``: whatever was
+opened is released, in reverse order, however the run ends. SIGINT and SIGTERM stop the loop at
+the next tick with the same clean shutdown.
 """
 
 from __future__ import annotations
 
 import argparse
-import faulthandler
+import contextlib
 import dataclasses
+import faulthandler
 import json
 import math
 import os
@@ -27,18 +37,23 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from spm_model import ParameterError
+from spm_model import OptionError, SetupError, ValidationError
+from spm_model.argcheck import boolean, endpoints_list, integer
 
-from . import record as R
-from .controllers import Controller
-from .loop import STALL_NS
-from .rearm import Rearm, RearmPolicy
+from . import options as run_limits
+from . import record as rec
+from .rearm import RearmPolicy
 from .rt import RtSettings, apply_rt, effective_spin_us, release_rt
 
+if TYPE_CHECKING:  # the loop (numba kernels) is imported where it runs, not for --help
+    from .loop import ServoLoop
+
 CONFIG_NAME = "servo_config.json"
+CONTROL_EVERY = 10  # ticks between two looks at the run-control subscriber (10 ms at 1 ms)
 
 
 @dataclass(frozen=True)
@@ -65,46 +80,42 @@ class ServoProcessConfig:
 
         from .run_setup import RunConfig
 
-        def real(name, v, ok, allowed):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v) or not ok(v):
-                raise ParameterError(name, v, allowed)
-
         RunConfig.from_dict(self.run)  # a dict of valid run options
         validate_namespace(self.namespace)
         for name in ("listen", "connect"):
-            eps = getattr(self, name)
-            if not isinstance(eps, (tuple, list)) or not all(isinstance(e, str) for e in eps):
-                raise ParameterError(name, eps, "must be a list of endpoint strings")
-            object.__setattr__(self, name, tuple(eps))
+            object.__setattr__(self, name, endpoints_list(name, getattr(self, name)))
         for name in ("autostart", "allow_remote"):
-            if not isinstance(getattr(self, name), bool):
-                raise ParameterError(name, getattr(self, name), "must be true or false")
-        real("start_timeout_s", self.start_timeout_s, lambda v: 0 < v <= 3600, "must be in (0, 3600] s")
-        real("stale_after_ms", self.stale_after_ms, lambda v: 0 < v < math.inf, "must be a number of ms > 0")
-        real("fallback_after_ms", self.fallback_after_ms, lambda v: v > 0, "must be a number of ms > 0 (or null)")
+            boolean(name, getattr(self, name))
+        run_limits.check("--start-timeout", self.start_timeout_s, "start_timeout_s")
+        run_limits.check("--stale-after", self.stale_after_ms, "stale_after_ms")
+        run_limits.check("--fallback-after", self.fallback_after_ms, "fallback_after_ms")
+        self.rt_settings()
+        if self.auth_file is not None and not isinstance(self.auth_file, str):
+            raise OptionError("auth_file", self.auth_file, "must be a file name or null")
+        if self.run_id is not None:
+            integer("run_id", self.run_id, 0, 2 ** 64 - 1)
+        run_limits.check("--record-every", self.record_every, "record_every")
+        self.rearm_policy()
+
+    def rt_settings(self) -> RtSettings:
         if not isinstance(self.rt, dict):
-            raise ParameterError("rt", self.rt, "must be an object of real-time settings (RtSettings fields)")
+            raise OptionError("rt", self.rt, "must be an object of real-time settings (RtSettings fields)")
         try:
-            RtSettings(**{**self.rt, "cpus": tuple(self.rt.get("cpus", ()))})
+            return RtSettings(**{**self.rt, "cpus": tuple(self.rt.get("cpus", ()))})
         except TypeError:
             allowed = sorted(f.name for f in dataclasses.fields(RtSettings))
-            raise ParameterError("rt", self.rt, f"unknown or bad real-time settings; allowed keys: {allowed}") from None
-        if self.auth_file is not None and not isinstance(self.auth_file, str):
-            raise ParameterError("auth_file", self.auth_file, "must be a file name or null")
-        if self.run_id is not None and (isinstance(self.run_id, bool) or not isinstance(self.run_id, int)
-                                        or not 0 <= self.run_id < 2 ** 64):
-            raise ParameterError("run_id", self.run_id, "must be an unsigned 64-bit integer or null")
-        if isinstance(self.record_every, bool) or not (isinstance(self.record_every, int)
-                                                       and 1 <= self.record_every <= 1000):
-            raise ParameterError("record_every", self.record_every, "must be an integer 1..1000")
-        if self.rearm is not None:
-            if not isinstance(self.rearm, dict):
-                raise ParameterError("rearm", self.rearm, "must be an object of RearmPolicy fields or null")
-            try:
-                RearmPolicy(**self.rearm)
-            except TypeError:
-                allowed = sorted(f.name for f in dataclasses.fields(RearmPolicy))
-                raise ParameterError("rearm", self.rearm, f"unknown re-arm settings; allowed keys: {allowed}") from None
+            raise OptionError("rt", self.rt, f"unknown or bad real-time settings; allowed keys: {allowed}") from None
+
+    def rearm_policy(self) -> RearmPolicy | None:
+        if self.rearm is None:
+            return None
+        if not isinstance(self.rearm, dict):
+            raise OptionError("rearm", self.rearm, "must be an object of RearmPolicy fields or null")
+        try:
+            return RearmPolicy(**self.rearm)
+        except TypeError:
+            allowed = sorted(f.name for f in dataclasses.fields(RearmPolicy))
+            raise OptionError("rearm", self.rearm, f"unknown re-arm settings; allowed keys: {allowed}") from None
 
     def to_json(self) -> str:
         d = dataclasses.asdict(self)
@@ -117,12 +128,12 @@ class ServoProcessConfig:
         try:
             d = json.loads(text)
         except ValueError as e:
-            raise ParameterError("--config", source or text[:60], f"is not JSON ({e})") from None
+            raise OptionError("--config", source or text[:60], f"is not JSON ({e})") from None
         names = {f.name for f in dataclasses.fields(cls)}
         if not isinstance(d, dict):
-            raise ParameterError("--config", source or d, f"must be a JSON object, not {json.dumps(d)[:60]}")
+            raise OptionError("--config", source or d, f"must be a JSON object, not {json.dumps(d)[:60]}")
         if set(d) - names:
-            raise ParameterError("--config", sorted(set(d) - names), f"unknown keys; allowed: {sorted(names)}")
+            raise OptionError("--config", source, f"has unknown keys {sorted(set(d) - names)}; allowed: {sorted(names)}")
         if d.get("fallback_after_ms") is None:
             d["fallback_after_ms"] = math.inf
         for k in ("listen", "connect"):
@@ -136,27 +147,148 @@ def _announce(event: str, **kw) -> None:
     sys.stdout.flush()
 
 
-def _warm(setup, loop) -> None:
-    """Compile every kernel a tick runs, on throw-away objects (no zenoh, no record)."""
+class Stop:
+    """Why the run must end, set by a signal handler or a run-control message; handed to the loop once it runs."""
+
+    def __init__(self):
+        self.reason: str | None = None
+        self.loop: ServoLoop | None = None
+
+    def request(self, reason: str) -> None:
+        if self.reason is None:
+            self.reason = reason
+        if self.loop is not None:
+            self.loop.request_stop(reason)
+
+
+class ControlInbox:
+    """The run-control subscriber, drained and decoded once per message by the process shell.
+
+    ``poll()`` returns the commands for this run, oldest first; undecodable payloads and
+    commands for another run are counted (``counts``), never acted on.
+    """
+
+    def __init__(self, subscriber, run_id: int):
+        self.sub = subscriber
+        self.run_id = run_id
+        self.counts = {"accepted": 0, "undecodable": 0, "foreign_run": 0}
+
+    def poll(self) -> list[str]:
+        from protocol.codec import DecodeError, decode_control
+
+        out = []
+        m = self.sub.try_recv()
+        while m is not None:
+            try:
+                rc = decode_control(m.payload.to_bytes())
+            except DecodeError:
+                self.counts["undecodable"] += 1
+            else:
+                if rc.run_id != self.run_id:
+                    self.counts["foreign_run"] += 1
+                else:
+                    self.counts["accepted"] += 1
+                    out.append((rc.command, rc.reason))
+            m = self.sub.try_recv()
+        return out
+
+
+@dataclass
+class ServoParts:
+    """What ``build`` validated and made: nothing here holds a socket or a file yet."""
+
+    cfg: ServoProcessConfig
+    run_dir: Path
+    setup: object  # servo_loop.run_setup.RunSetup
+    rt: RtSettings
+    settings: object  # protocol.zenoh_config.ZenohSettings
+    keys: object  # protocol.keys.Keys
+    run_id: int
+    drive: object  # servo_loop.drive.Drive
+    clock: object  # servo_loop.clock.RealClock
+
+
+def build(cfg: ServoProcessConfig, run_dir: Path) -> ServoParts:
+    """Validate and build everything from the configuration, then compile and warm every kernel."""
+    from protocol.keys import Keys
+    from protocol.messages import new_run_id
+    from protocol.zenoh_config import secure_settings
+
+    from .clock import RealClock
+    from .run_setup import RunConfig, RunSetup
+
+    setup = RunSetup(RunConfig.from_dict(cfg.run))
+    rt = cfg.rt_settings()
+    settings = secure_settings(cfg.auth_file, listen=cfg.listen, connect=cfg.connect, allow_remote=cfg.allow_remote)
+    parts = ServoParts(cfg=cfg, run_dir=run_dir, setup=setup, rt=rt, settings=settings, keys=Keys(cfg.namespace),
+                       run_id=cfg.run_id or new_run_id(), drive=setup.drive(realtime=True, run_dir=run_dir),
+                       clock=RealClock(spin_us=effective_spin_us(rt)))
+    _warm(parts)
+    return parts
+
+
+def _warm(parts: ServoParts) -> None:
+    """Compile every kernel a tick runs, on throw-away buffers (no zenoh, no record, no drive I/O)."""
     from protocol import codec
+    from protocol.link import NullLink
+    from protocol.messages import ServoState
+
+    from .clock import VirtualClock
 
     codec.warm_up()
-    codec.encode(loop.state)
-    loop.warm_up()
-    d = setup.drive()
-    from .drive import EncoderSample
+    codec.ServoStateEncoder()(ServoState.empty())
+    parts.setup.build_loop(VirtualClock(), NullLink(), rec.MemoryRecord(1), drive=parts.drive).warm_up()
 
-    s = EncoderSample()
-    d.open(0)
-    d.enable(0)
-    for i in range(1, 4):
-        d.read(i * 1_000_000, s)
-        d.write(np.zeros(6), i * 1_000_000)
-    d.close(4_000_000)
-    loop.initial_dynamics(s.position_m, np.zeros(6))
-    loop.initial_dynamics(None, None, pose=setup.model.home)
-    if loop.probe is not None:
-        loop.probe(np.zeros(len(R.COLUMNS)))
+
+def _isolate_loop_cpu(stack: contextlib.ExitStack, open_session, settings):
+    """Open the session; with ``SPM_SERVO_MAIN_CPU=N`` (an experiment hook) zenoh's threads avoid CPU N."""
+    main_cpu = os.environ.get("SPM_SERVO_MAIN_CPU")
+    if main_cpu is not None:
+        others = set(range(os.cpu_count() or 1)) - {int(main_cpu)}
+        os.sched_setaffinity(0, others or {int(main_cpu)})  # zenoh's threads inherit this
+    session = stack.enter_context(open_session(settings))
+    if main_cpu is not None:
+        os.sched_setaffinity(0, {int(main_cpu)})  # the loop thread alone
+    return session
+
+
+def wait_for_start(parts: ServoParts, link, inbox: ControlInbox, stop: Stop) -> bool:
+    """Wait for the launcher's ``start`` (or the server's liveliness with ``autostart``); False: do not run."""
+    deadline = time.monotonic() + parts.cfg.start_timeout_s
+    while stop.reason is None and time.monotonic() < deadline:
+        link.drain_liveliness()
+        if parts.cfg.autostart and link.server_alive:
+            return True
+        for command, why in inbox.poll():
+            if command == "start":
+                return True
+            if command in ("stop", "shutdown"):
+                stop.request(f"run control {command} before start")
+        time.sleep(0.002)
+    if stop.reason is None:
+        stop.request("no start within start_timeout_s")
+    return False
+
+
+def run_loop(parts: ServoParts, loop: ServoLoop, inbox: ControlInbox, stop: Stop) -> dict:
+    """Run the loop with run control polled every ``CONTROL_EVERY`` ticks; returns what the real-time settings did."""
+
+    def take_control(view) -> None:
+        for command, why in inbox.poll():
+            if command in ("stop", "shutdown"):
+                stop.request(f"run control {command}: {why}")
+
+    loop.observe(take_control, every=CONTROL_EVERY)
+    stop.loop = loop
+    if stop.reason is not None:
+        loop.request_stop(stop.reason)
+    rt_applied = apply_rt(parts.rt)
+    rt_applied["spin_us"] = parts.clock.spin_ns * 1e-3
+    try:
+        loop.run()
+    finally:
+        release_rt(parts.rt)
+    return rt_applied
 
 
 STALL_LIST_MAX = 100
@@ -168,6 +300,8 @@ def _stall_list(cols) -> list:
     ``t_s`` is the record's own value, not rounded: a supervisor stop on the tick that ended a
     stall carries the same ``t_s`` and compares equal to it (``experiments.metrics.stall_before_stop``).
     """
+    from .loop import STALL_NS
+
     late = cols["wake_late_us"] if cols["t_s"].size else np.zeros(0)
     i = np.flatnonzero(late > STALL_NS * 1e-3)
     if i.size > STALL_LIST_MAX:
@@ -175,41 +309,47 @@ def _stall_list(cols) -> list:
     return [[float(cols["t_s"][j]), round(float(late[j]) * 1e-3, 3)] for j in i]
 
 
-def summarize_servo(loop, link, hist, rt_applied: dict, reason: str, run_dir: Path) -> dict:
-    cols = R.load_record(run_dir)
+def _pct(a) -> dict:
+    a = np.asarray(a, float)
+    a = a[np.isfinite(a)]
+    if a.size == 0:
+        return {"p50": None, "p99": None, "max": None}
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
+def summarise(parts: ServoParts, loop: ServoLoop, link_counts: dict, control_counts: dict, rt_applied: dict,
+              reason: str) -> dict:
+    """The servo's summary (``servo.json``) from its loop, its link's counters and its record."""
+    cols = rec.load_record(parts.run_dir)
     new = cols["snap_new"] > 0 if cols["t_s"].size else np.zeros(0, bool)
-
-    def pct(a):
-        a = np.asarray(a, float)
-        a = a[np.isfinite(a)]
-        if a.size == 0:
-            return {"p50": None, "p99": None, "max": None}
-        return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
-
     st = loop.stats
+    hist = loop.hist
     return {
-        "run_id": loop.run_id,
+        "run_id": parts.run_id,
         "exit_reason": reason,
         "ticks": st.ticks,
         "deadline_misses": st.deadline_misses,
         "end_wake_late_us": st.end_late_ns * 1e-3,  # a stall that ended the run (no tick after it)
-        "reentries": loop.ctl.reentries,
+        "reentries": loop.controller.reentries,
         "overruns": st.overruns,
         "stalls": {"count": st.stalls, "longest_ms": st.longest_stall_ms, "list": _stall_list(cols)},
         "limited_ticks": st.limited_ticks,
         "snapshots_used": st.snapshots_used,
         "fallbacks": st.fallbacks,
-        "supervisor": loop.supervisor.describe() if loop.supervisor is not None else None,
+        "observer_errors": {"count": st.observer_errors, "first": st.first_observer_error or None},
+        "supervisor": loop.supervisor.verdict.describe() if loop.supervisor is not None else None,
         "rearms": None if loop.rearm is None else {"count": loop.rearm.count, "history": loop.rearm.history},
-        "period_us": pct(cols["dt_us"][1:]),
-        "wake_latency_us": pct(cols["wake_late_us"]),
-        "tick_compute_us": pct(cols["compute_us"]),
-        "stage_us": {k: pct(cols[f"{k}_us"]) for k in ("read", "poll", "update", "write", "publish")},
-        "drive_prepare_us": pct(cols["prepare_us"]),  # Drive.prepare, in the wait before each tick
-        "staleness_ms": pct(cols["staleness_ms"]),
-        "transport_us": pct(cols["snap_transport_us"][new]),
+        "period_us": _pct(cols["dt_us"][1:]),
+        "wake_latency_us": _pct(cols["wake_late_us"]),
+        "tick_compute_us": _pct(cols["compute_us"]),
+        "stage_us": {k: _pct(cols[f"{k}_us"]) for k in ("read", "poll", "update", "write", "publish")},
+        "drive_prepare_us": _pct(cols["prepare_us"]),  # Drive.prepare, in the wait before each tick
+        "staleness_ms": _pct(cols["staleness_ms"]),
+        "transport_us": _pct(cols["snap_transport_us"][new]),
         "histograms": {"period_us": hist.period.summary(), "wake_latency_us": hist.wake.summary()},
-        "link": link.counts,
+        "link": link_counts,
+        "run_control": control_counts,
+        "drive": {"name": loop.drive.name, "state": loop.drive.state.name},
         "drive_state": loop.drive.state.name,
         "rt": rt_applied,
         "t0_ns": loop.t0_ns,
@@ -223,170 +363,93 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
     p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                    help="zenoh endpoint of the dynamics server (overrides the configuration)")
     p.add_argument("--namespace", default=None, help="key-expression namespace (overrides the configuration)")
+    p.add_argument("--drive", default=None, metavar="NAME|module:callable",
+                   help="the drive factory (overrides the configuration's run.drive; default simulated)")
     p.add_argument("--autostart", action="store_true",
                    help="start when the dynamics server is alive instead of waiting for a launcher's start")
     return p
 
 
+def load_config(a) -> tuple[ServoProcessConfig, Path]:
+    """The configuration the arguments name, with their overrides applied (validated)."""
+    run_dir = Path(a.run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise OptionError("--run-dir", a.run_dir, "must be a directory, not an existing file")
+    cfg_path = Path(a.config) if a.config else run_dir / CONFIG_NAME
+    if not a.config and not cfg_path.is_file():
+        raise OptionError("--run-dir", a.run_dir, f"must be a run directory holding {CONFIG_NAME} (or give --config)")
+    if not cfg_path.is_file():
+        raise OptionError("--config", str(cfg_path), "must be an existing servo configuration (JSON)")
+    try:
+        text = cfg_path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise OptionError("--config", str(cfg_path), f"must be a readable text file ({e})") from None
+    cfg = ServoProcessConfig.from_json(text, source=str(cfg_path))
+    changes = {}
+    if a.connect:
+        changes["connect"] = tuple(a.connect)
+    if a.namespace is not None:
+        changes["namespace"] = a.namespace
+    if a.autostart:
+        changes["autostart"] = True
+    if a.drive is not None:
+        changes["run"] = {**cfg.run, "drive": a.drive}
+    return (dataclasses.replace(cfg, **changes) if changes else cfg), run_dir
+
+
 def main(argv=None, args=None) -> int:
     a = args if args is not None else build_parser().parse_args(argv)
-    run_dir = Path(a.run_dir)
     try:
-        if run_dir.exists() and not run_dir.is_dir():
-            raise ParameterError("--run-dir", a.run_dir, "must be a directory, not an existing file")
-        cfg_path = Path(a.config) if a.config else run_dir / CONFIG_NAME
-        if not a.config and not cfg_path.is_file():
-            raise ParameterError("--run-dir", a.run_dir, f"must be a run directory holding {CONFIG_NAME} "
-                                                         "(or give --config)")
-        if not cfg_path.is_file():
-            raise ParameterError("--config", str(cfg_path), "must be an existing servo configuration (JSON)")
-        try:
-            text = cfg_path.read_text()
-        except (OSError, UnicodeDecodeError) as e:
-            raise ParameterError("--config", str(cfg_path), f"must be a readable text file ({e})") from None
-        cfg = ServoProcessConfig.from_json(text, source=str(cfg_path))
-        if a.connect:
-            cfg = dataclasses.replace(cfg, connect=tuple(a.connect))
-        if a.namespace is not None:
-            cfg = dataclasses.replace(cfg, namespace=a.namespace)
-        if a.autostart:
-            cfg = dataclasses.replace(cfg, autostart=True)
-        return run(cfg, run_dir)
-    except ParameterError as e:
+        cfg, run_dir = load_config(a)
+        parts = build(cfg, run_dir)
+    except (ValidationError, SetupError) as e:
         sys.stderr.write(f"servo: error: {e}\n")
         return 2
+    return run(parts)
 
 
-def run(cfg: ServoProcessConfig, run_dir: Path) -> int:
+def run(parts: ServoParts) -> int:
+    """Steps 2-4 with every resource scoped; the process's exit code."""
     import zenoh
 
-    from protocol.codec import DecodeError, decode_control
-    from protocol.keys import Keys
-    from protocol.messages import ServoState, new_run_id
-    from protocol.zenoh_config import listening_endpoints, open_session, secure_settings
+    from protocol.zenoh_config import listening_endpoints, open_session
 
-    from .clock import RealClock
-    from .loop import NullLink, ServoLoop
-    from .run_setup import RunConfig, RunSetup
-    from .startup_dynamics import StartupDynamics
-    from .telemetry import LoopHistograms, TelemetryPublisher
+    from .telemetry import TelemetryPublisher
     from .zenoh_link import ZenohLink
 
-    # ---- everything validated before anything starts
-    setup = RunSetup(RunConfig.from_dict(cfg.run))
-    rt = RtSettings(**{**cfg.rt, "cpus": tuple(cfg.rt.get("cpus", ()))})
-    keys = Keys(cfg.namespace)
-    settings = secure_settings(cfg.auth_file, listen=cfg.listen, connect=cfg.connect, allow_remote=cfg.allow_remote)
-    run_id = cfg.run_id or new_run_id()
-    drive = setup.drive()
-    probe = None
-    if hasattr(drive, "plant"):
-        from hil.factory import make_truth_probe
-
-        probe = make_truth_probe(drive)
-    stop = {"requested": False, "reason": "end of run"}
+    stop = Stop()
 
     def on_signal(signum, frame):
-        stop["requested"] = True
-        stop["reason"] = signal.Signals(signum).name
+        stop.request(signal.Signals(signum).name)
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # kill -USR1 PID: every thread's stack to stderr
+    run_dir, keys, cfg = parts.run_dir, parts.keys, parts.cfg
     run_dir.mkdir(parents=True, exist_ok=True)
-    hist = LoopHistograms()
-    state = ServoState.empty()
-    clock = RealClock(spin_us=effective_spin_us(rt))
-    warm_loop = ServoLoop(setup.loop_cfg, setup.drive(), NullLink(), clock, Controller(setup.controller_cfg),
-                          setup.legs, R.MemoryRecord(1), StartupDynamics(setup.model), probe=probe, state_msg=state,
-                          compensator=setup.compensator(), supervisor=setup.supervisor())
-    _warm(setup, warm_loop)
-
-    main_cpu = os.environ.get("SPM_SERVO_MAIN_CPU")  # experiment hook, see below
-    if main_cpu is not None:
-        others = set(range(os.cpu_count() or 1)) - {int(main_cpu)}
-        os.sched_setaffinity(0, others or {int(main_cpu)})  # zenoh's threads inherit this
-    session = open_session(settings)
-    if main_cpu is not None:
-        os.sched_setaffinity(0, {int(main_cpu)})  # the loop thread alone
-    link = tele = token = ctl = None
-    try:
-        link = ZenohLink(session, keys, run_id)
-        ctl = session.declare_subscriber(keys.control, zenoh.handlers.FifoChannel(16))
-        rec = R.FileRecord(run_dir, meta={"run_id": run_id, "role": "servo"}, every=cfg.record_every)
-        loop = ServoLoop(dataclasses.replace(setup.loop_cfg, stale_after_ms=cfg.stale_after_ms,
-                                             fallback_after_ms=cfg.fallback_after_ms),
-                         drive, link, clock, Controller(setup.controller_cfg), setup.legs, rec,
-                         StartupDynamics(setup.model), run_id=run_id, probe=probe, state_msg=state, hist=hist,
-                         compensator=setup.compensator(), supervisor=setup.supervisor(drive.peak_force_n),
-                         rearm=None if cfg.rearm is None else Rearm(RearmPolicy(**cfg.rearm)))
-        truth = (lambda: drive.plant.pose) if probe is not None else None
-        tele = TelemetryPublisher(session, keys.telemetry, run_id, hist, truth_pose=truth)
-
-        def telemetry(lp, k):
-            tele(lp, k)
-            m = ctl.try_recv()
-            while m is not None:
-                try:
-                    rc = decode_control(m.payload.to_bytes())
-                    if rc.run_id == run_id and rc.command in ("stop", "shutdown"):
-                        stop["requested"] = True
-                        stop["reason"] = f"run control {rc.command}: {rc.reason}"
-                except DecodeError:
-                    pass
-                m = ctl.try_recv()
-            if stop["requested"]:
-                lp.stop_requested = True
-
-        loop.telemetry = telemetry
-        token = session.liveliness().declare_token(keys.alive_servo)
-        _announce("ready", endpoints=listening_endpoints(session), run_id=run_id, namespace=cfg.namespace)
-        # ---- wait for the start
-        deadline = time.monotonic() + cfg.start_timeout_s
-        started = False
-        while not stop["requested"] and time.monotonic() < deadline:
-            link.start(0)
-            if cfg.autostart and link.server_alive:
-                started = True
-                break
-            m = ctl.try_recv()
-            if m is not None:
-                try:
-                    rc = decode_control(m.payload.to_bytes())
-                    if rc.run_id == run_id and rc.command == "start":
-                        started = True
-                        break
-                    if rc.run_id == run_id and rc.command in ("stop", "shutdown"):
-                        stop["requested"] = True
-                        stop["reason"] = f"run control {rc.command} before start"
-                except DecodeError:
-                    pass
-            time.sleep(0.002)
-        if not started:
-            if not stop["requested"]:
-                stop["reason"] = "no start within start_timeout_s"
-            rec.close()
-            _announce("done", run_id=run_id, reason=stop["reason"], ran=False)
-            return 0 if stop["requested"] else 3
-        rt_applied = apply_rt(rt)
-        rt_applied["spin_us"] = clock.spin_ns * 1e-3
-        try:
-            loop.stop_requested = stop["requested"]
-            loop.run()
-        finally:
-            release_rt(rt)
+    with contextlib.ExitStack() as stack:
+        session = _isolate_loop_cpu(stack, open_session, parts.settings)
+        link = stack.enter_context(ZenohLink(session, keys, parts.run_id))
+        inbox = ControlInbox(stack.enter_context(session.declare_subscriber(keys.control,
+                                                                            zenoh.handlers.FifoChannel(16))),
+                             parts.run_id)
+        record = stack.enter_context(rec.FileRecord(run_dir, meta={"run_id": parts.run_id, "role": "servo"},
+                                                    every=cfg.record_every))
+        loop = parts.setup.build_loop(parts.clock, link, record, drive=parts.drive, run_id=parts.run_id,
+                                      stale_after_ms=cfg.stale_after_ms, fallback_after_ms=cfg.fallback_after_ms,
+                                      rearm=cfg.rearm_policy(), histograms=True)
+        tele = stack.enter_context(TelemetryPublisher(session, keys.telemetry, parts.run_id, rejected=link.rejected))
+        loop.observe(tele, every=10)
+        stack.enter_context(session.liveliness().declare_token(keys.alive_servo))
+        _announce("ready", endpoints=listening_endpoints(session), run_id=parts.run_id, namespace=cfg.namespace)
+        if not wait_for_start(parts, link, inbox, stop):
+            _announce("done", run_id=parts.run_id, reason=stop.reason, ran=False)
+            return 0 if not stop.reason.startswith("no start") else 3
+        rt_applied = run_loop(parts, loop, inbox, stop)
         for sig in (signal.SIGTERM, signal.SIGINT):  # shutting down already: a late signal must not kill
             signal.signal(sig, signal.SIG_IGN)      # the process while it writes its results
-        reason = stop["reason"] if stop["requested"] else (loop.stats.stopped_reason or "end of run")
-        summary = summarize_servo(loop, link, hist, rt_applied, reason, run_dir)
-        (run_dir / "servo.json").write_text(json.dumps(summary, indent=1, default=float) + "\n")
-        _announce("done", run_id=run_id, reason=reason, ran=True, ticks=loop.stats.ticks)
-        return 0
-    finally:
-        for h in (tele, token, ctl):
-            try:
-                if h is not None:
-                    (h.close if hasattr(h, "close") else h.undeclare)()
-            except Exception:  # noqa: BLE001
-                pass
-        session.close()
+        reason = stop.reason or loop.stats.stopped_reason or "end of run"
+        summary = summarise(parts, loop, link.counts, dict(inbox.counts), rt_applied, reason)
+    (run_dir / "servo.json").write_text(json.dumps(summary, indent=1, default=float) + "\n")
+    _announce("done", run_id=parts.run_id, reason=reason, ran=True, ticks=loop.stats.ticks)
+    return 0

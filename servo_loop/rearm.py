@@ -10,6 +10,10 @@ the small remaining error taken back smoothly); the supervisor's limits apply ag
 re-arm is counted and its breach kept (``history``); after ``max_rearms`` the run ends as a
 normal one would.
 
+Like the supervisor, the policy only decides: ``step`` returns a :class:`RearmAction` and the
+loop does it (resets the drive's fault and enables it, or resumes: shifts the command, resets
+the controller and the supervisor, or ends the run).
+
 This exists because this shared VM stalls for 100-170 ms every minute or two, and each such
 stall is, correctly, a breach for a platform moving at speed: a soak must be able to survive
 its environment to measure memory, misses and losses over minutes. A real installation
@@ -20,12 +24,22 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from enum import IntEnum
 
-from spm_model import ParameterError
+from spm_model import OptionError
 
-from .drive import DriveState, Status
+from .drive import DriveState
 
 IDLE, HOLDING, ENABLING = 0, 1, 2
+
+
+class RearmAction(IntEnum):
+    """What the loop must do this tick for the re-arm policy."""
+
+    NONE = 0  # nothing (holding at rest, or waiting for the drive to report enabled)
+    ENABLE = 1  # reset the drive's fault if it has one, then enable it; report a refusal with ``refused``
+    RESUME = 2  # the drive is enabled: shift the command by ``time_lost_s``, reset controller and supervisor
+    GIVE_UP = 3  # end the run with ``reason``
 
 
 @dataclass(frozen=True)
@@ -38,19 +52,21 @@ class RearmPolicy:
         for f in ("hold_s", "enable_timeout_s"):
             v = getattr(self, f)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
-                raise ParameterError(f"rearm.{f}", v, "must be a number of seconds > 0")
+                raise OptionError(f"rearm.{f}", v, "must be a number of seconds > 0")
         if isinstance(self.max_rearms, bool) or not (isinstance(self.max_rearms, int) and self.max_rearms >= 1):
-            raise ParameterError("rearm.max_rearms", self.max_rearms, "must be an integer >= 1")
+            raise OptionError("rearm.max_rearms", self.max_rearms, "must be an integer >= 1")
 
 
 class Rearm:
-    """The re-arm state machine; ``step`` is called by the loop every tick while ``active``."""
+    """The re-arm state machine; the loop calls ``step`` every tick while ``active`` and does what it returns."""
 
     def __init__(self, policy: RearmPolicy):
         self.policy = policy
         self.phase = IDLE
         self.count = 0
         self.history: list[dict] = []
+        self.time_lost_s = 0.0  # with RESUME: how far the command is shifted (s)
+        self.reason = ""  # with GIVE_UP: why
         self._since_s = 0.0
         self._t_breach_s = 0.0
 
@@ -68,32 +84,30 @@ class Rearm:
         self._t_breach_s = t_breach_s
         self.history.append({**breach, "stopped_s": t_s})
 
-    def step(self, loop, t_s: float, wake: int) -> None:
-        drive = loop.drive
+    def step(self, t_s: float, drive_state: DriveState) -> RearmAction:
         if self.phase == HOLDING:
             if t_s - self._since_s < self.policy.hold_s:
-                return
-            if drive.state == DriveState.FAULT:
-                drive.fault_reset(wake)
-            st = drive.enable(wake)
-            if st & Status.REFUSED and drive.state == DriveState.FAULT:
-                self._give_up(loop, "the drive refused to leave its fault state")
-                return
+                return RearmAction.NONE
             self.phase = ENABLING
             self._since_s = t_s
-        elif self.phase == ENABLING:
-            if drive.state == DriveState.OPERATION_ENABLED:
+            return RearmAction.ENABLE
+        if self.phase == ENABLING:
+            if drive_state == DriveState.OPERATION_ENABLED:
                 # resume the command from the breach: shift it by the time lost since
-                loop.t_offset_s += t_s - self._t_breach_s
-                loop.ctl.reset()
-                loop.supervisor.reset(loop)
+                self.time_lost_s = t_s - self._t_breach_s
                 self.count += 1
                 self.history[-1]["resumed_s"] = t_s
                 self.phase = IDLE
-            elif t_s - self._since_s > self.policy.enable_timeout_s:
-                self._give_up(loop, f"the drive did not enable (state {drive.state.name})")
+                return RearmAction.RESUME
+            if t_s - self._since_s > self.policy.enable_timeout_s:
+                return self._give_up(f"the drive did not enable (state {drive_state.name})")
+        return RearmAction.NONE
 
-    def _give_up(self, loop, why: str) -> None:
+    def refused(self) -> RearmAction:
+        """The drive refused to leave its fault state when told to enable: give up."""
+        return self._give_up("the drive refused to leave its fault state")
+
+    def _give_up(self, why: str) -> RearmAction:
         self.phase = IDLE
-        loop.stop_requested = True
-        loop.stats.stopped_reason = f"re-arm failed: {why}"
+        self.reason = f"re-arm failed: {why}"
+        return RearmAction.GIVE_UP

@@ -1,6 +1,7 @@
 """The per-tick record: named float64 columns, kept in memory or written to disk as the run goes.
 
-One row per servo tick. ``MemoryRecord`` preallocates the whole run (``spm simulate``);
+One row per servo tick: the loop fills its tick row (``COLUMNS``, read by the ``TickView`` too)
+and hands it, read-only, to the record's ``append``. ``MemoryRecord`` preallocates the whole run (``spm simulate``);
 ``FileRecord`` appends rows to ``record.bin`` (raw little-endian float64, ``record.json``
 beside it names the columns) and flushes at least every ``flush_ms``, so a killed process
 leaves every row up to the last flush readable; ``close`` also writes ``record.npy``.
@@ -13,6 +14,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from abc import ABC, abstractmethod
 from pathlib import Path
 
 import numpy as np
@@ -46,27 +48,49 @@ def col(name: str) -> int:
 
 
 def block(prefix: str) -> slice:
-    """The 6 columns ``prefix1..prefix6`` (or the pose/w_hat columns by prefix) as a slice."""
-    idx = [i for c, i in INDEX.items() if c.startswith(prefix)]
+    """The contiguous columns of one block as a slice: ``prefix1..prefix6`` for a leg block (``"s"``,
+    ``"l_meas"``), or every ``prefix_*`` column (``"pose_true"``, ``"w_hat"``, ``"dist"``)."""
+    if f"{prefix}1" in INDEX:
+        idx = [INDEX[f"{prefix}{j + 1}"] for j in range(LEG)]
+    else:
+        p = prefix if prefix.endswith("_") else prefix + "_"
+        idx = [i for c, i in INDEX.items() if c.startswith(p)]
+    if not idx or idx != list(range(idx[0], idx[0] + len(idx))):
+        raise KeyError(f"no contiguous block of record columns {prefix!r}")
     return slice(idx[0], idx[-1] + 1)
 
 
-class MemoryRecord:
-    """The whole run in one preallocated (n_rows, n_cols) array."""
+class Record(ABC):
+    """Where the loop's tick rows go: ``append`` once per tick (no blocking, no allocation), ``close`` at the end."""
+
+    n: int  # rows kept so far
+
+    @abstractmethod
+    def append(self, row: np.ndarray, now_ns: int) -> None:
+        """Keep a copy of this tick's row (``len(COLUMNS)`` float64); ``now_ns`` paces any flushing."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Make everything kept durable; safe to call twice."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class MemoryRecord(Record):
+    """The whole run in one preallocated (n_rows, n_cols) array; rows beyond ``n_rows`` are not kept."""
 
     def __init__(self, n_rows: int):
         self.data = np.full((n_rows, len(COLUMNS)), np.nan)
         self.n = 0
 
-    def row(self) -> np.ndarray:
-        return self.data[self.n]
-
-    def commit(self, now_ns: int = 0) -> None:
-        self.n += 1
-
-    @property
-    def full(self) -> bool:
-        return self.n >= self.data.shape[0]
+    def append(self, row: np.ndarray, now_ns: int = 0) -> None:
+        if self.n < self.data.shape[0]:
+            self.data[self.n] = row
+            self.n += 1
 
     def columns(self) -> dict:
         return {c: self.data[: self.n, i] for i, c in enumerate(COLUMNS)}
@@ -75,7 +99,7 @@ class MemoryRecord:
         pass
 
 
-class FileRecord:
+class FileRecord(Record):
     """Rows appended to ``dir/record.bin`` in chunks, flushed at least every ``flush_ms``.
 
     ``every``: keep one tick in this many (long soak runs); the summary statistics of the loop
@@ -98,13 +122,11 @@ class FileRecord:
         self._last_flush = time.monotonic_ns()
         self.closed = False
 
-    def row(self) -> np.ndarray:
-        return self.buf[self.i]
-
-    def commit(self, now_ns: int) -> None:
+    def append(self, row: np.ndarray, now_ns: int) -> None:
         self._skip += 1
         if self._skip >= self.every:
             self._skip = 0
+            self.buf[self.i] = row
             self.i += 1
             self.n += 1
         if self.i >= self.buf.shape[0] or (self.i and now_ns - self._last_flush >= self.flush_ns):

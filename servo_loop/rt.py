@@ -7,7 +7,7 @@ run, the summary says what was applied).
 
 The wait before each deadline (``spin_us``) belongs here too, because the right value depends
 on the scheduling class. Without ``--rt`` the loop spins the whole period, yielding
-(``servo_loop.clock``: on this VM any sleep makes the next tick 4-5x slower). Under
+(``servo_loop.clock``: on the VMs measured, docs/architecture.md, a sleep slows the next tick). Under
 SCHED_FIFO a whole-period spin is wrong twice over: ``sched_yield`` yields only to real-time
 threads of the same priority, so zenoh's ordinary threads on that CPU starve, and once the
 real-time tasks of a CPU have used ``/proc/sys/kernel/sched_rt_runtime_us`` (950 ms) of a
@@ -23,7 +23,9 @@ import gc
 import os
 from dataclasses import dataclass
 
-from spm_model import ParameterError
+from spm_model import OptionError
+
+from . import options as run_limits
 
 from .clock import DEFAULT_SPIN_US as FULL_PERIOD_SPIN_US  # no sleep: spin (and yield) the whole period
 
@@ -41,16 +43,13 @@ class RtSettings:
     spin_us: float | None = None  # spin before each deadline (us); None: whole period, RT_SPIN_US with --rt
 
     def __post_init__(self):
-        v = self.spin_us
-        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1e9):
-            raise ParameterError("--spin-us", v, "must be a number of microseconds in [0, 1e9] "
-                                                 "(1000 or more: spin the whole 1 ms period)")
-        if not (isinstance(self.priority, int) and 1 <= self.priority <= 99):
-            raise ParameterError("--rt-priority", self.priority, "must be an integer 1..99")
+        if self.spin_us is not None:  # 1000 us or more: spin the whole 1 ms period
+            run_limits.check("--spin-us", self.spin_us)
+        run_limits.check("--rt-priority", self.priority)
         n = os.cpu_count() or 1
         for c in self.cpus:
             if not (isinstance(c, int) and 0 <= c < n):
-                raise ParameterError("--rt-cpus", self.cpus, f"must be CPU numbers in 0..{n - 1}")
+                raise OptionError("--rt-cpus", self.cpus, f"must be CPU numbers in 0..{n - 1}")
 
 
 def effective_spin_us(s: RtSettings) -> float:

@@ -3,32 +3,32 @@
 Before the first snapshot arrives, the servo computes the dynamics once at its measured
 start pose (FK from home, at rest). When the dynamics server is lost (snapshot too old, or
 its liveliness token gone), it falls back to the dynamics at the last good pose, at rest:
-``M`` and ``G`` there, ``V`` zero, computed once at the switch.
+``M`` and ``G`` there, ``V`` zero, computed once at the switch. Both fill a preallocated
+``spm_model.DynamicsData``.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from spm_model import PlatformModel
+from spm_model import DynamicsData, PlatformModel
 
 
 class StartupDynamics:
-    """``__call__(legs, rates, pose=None) -> (M, V, G, J, pose, twist)``, as ``ServoLoop`` expects."""
+    """``at_start(out, legs)`` and ``at_pose(out, pose)`` fill ``out`` with the model's terms at rest."""
 
     def __init__(self, model: PlatformModel, frozen_at_home: bool = False):
         self.model = model
-        self.frozen_at_home = frozen_at_home
+        self.frozen_at_home = frozen_at_home  # --staleness frozen: the terms at home, never updated
 
-    def at_pose(self, pose):
-        d = self.model.joint_dynamics(pose)
-        return d.M, d.V, d.G, d.J, np.asarray(pose, dtype=float).copy(), np.zeros(6)
+    def at_pose(self, out: DynamicsData, pose: np.ndarray) -> DynamicsData:
+        """The terms at ``pose`` (m, rad), at rest: the fallback at the last good pose."""
+        return self.model.joint_dynamics(pose, None, out=out)
 
-    def __call__(self, legs, rates, pose=None):
+    def at_start(self, out: DynamicsData, legs_m: np.ndarray) -> DynamicsData:
+        """The terms at the pose the measured ``legs_m`` give (FK from home), at rest; home if FK fails."""
         m = self.model
         if self.frozen_at_home:
-            return self.at_pose(m.home)
-        if legs is None:  # fallback at the last good pose
-            return self.at_pose(m.home if pose is None else pose)
-        f = m.fk(legs, m.home)
-        return self.at_pose(f.pose if f.converged else m.home)
+            return self.at_pose(out, m.home)
+        f = m.fk(legs_m, m.home)
+        return self.at_pose(out, f.pose if f.converged else m.home)

@@ -19,17 +19,23 @@ force saturation       commands beyond the drive's peak in ``saturation_s`` wort
 snapshot age           the dynamics in use older than ``max_snapshot_age_ms``        10 s
 =====================  ==========================================================  ==============
 
-A breach writes the gravity load ``G`` as a holding force, then commands the drive's quick stop
-(decelerate on its ramp and hold, then disable with the brakes on), records the reason, the leg and the offending value, and ends the run once
-the drive is disabled. Nothing raises: a breach is a state, counted and reported. The
-fallback from stale dynamics (``LoopConfig.fallback_after_ms``) is not a breach; only a
-snapshot older than ``max_snapshot_age_ms`` is.
+The supervisor only judges (as LinuxCNC's ``estop_latch`` outputs a signal and the wiring
+decides what stops): ``check`` takes the tick's measurements and command as explicit inputs and
+returns a :class:`Verdict`, ok or a latched stop with its :class:`StopReason`, the leg, the
+offending value and the holding force to write. The loop acts on it: it writes that holding
+force (the gravity load ``G`` of the dynamics in use), commands the drive's quick stop
+(decelerate on its ramp and hold, then disable with the brakes on), and ends the run once the
+drive is disabled (or hands it to the re-arm policy, ``servo_loop.rearm``). Nothing raises: a
+breach is a state, counted and reported. The fallback from stale dynamics
+(``LoopOptions.fallback_after_ms``) is not a breach; only a snapshot older than
+``max_snapshot_age_ms`` is.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from enum import IntEnum
 
 import numpy as np
 from numba import njit
@@ -39,12 +45,38 @@ from spm_model import ParameterError
 from .drive import DriveState, Status
 
 _LIMITED = int(Status.LIMITED)
+_FAULTED = (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE)
 
-OK = 0
-REASONS = {
-    0: "ok", 1: "drive fault", 2: "consecutive deadline misses", 3: "encoder jump", 4: "frozen encoder",
-    5: "leg soft limit", 6: "leg speed", 7: "tracking error", 8: "force saturation", 9: "snapshot age",
+
+class StopReason(IntEnum):
+    """Why the supervisor stopped the platform (the record's ``supervisor`` column holds the value)."""
+
+    OK = 0
+    DRIVE_FAULT = 1
+    CONSECUTIVE_MISSES = 2
+    ENCODER_JUMP = 3
+    FROZEN_ENCODER = 4
+    SOFT_LIMIT = 5
+    LEG_SPEED = 6
+    TRACKING_ERROR = 7
+    FORCE_SATURATION = 8
+    SNAPSHOT_AGE = 9
+
+    @property
+    def text(self) -> str:
+        """The reason as the summaries and reports print it (``"leg soft limit"``)."""
+        return _REASON_TEXT[self]
+
+
+_REASON_TEXT = {
+    StopReason.OK: "ok", StopReason.DRIVE_FAULT: "drive fault",
+    StopReason.CONSECUTIVE_MISSES: "consecutive deadline misses", StopReason.ENCODER_JUMP: "encoder jump",
+    StopReason.FROZEN_ENCODER: "frozen encoder", StopReason.SOFT_LIMIT: "leg soft limit",
+    StopReason.LEG_SPEED: "leg speed", StopReason.TRACKING_ERROR: "tracking error",
+    StopReason.FORCE_SATURATION: "force saturation", StopReason.SNAPSHOT_AGE: "snapshot age",
 }
+#: Reason texts by code, for readers of a record's ``supervisor`` column.
+REASONS = {int(r): r.text for r in StopReason}
 
 
 @dataclass(frozen=True)
@@ -79,7 +111,8 @@ def leg_checks(counts, prev_counts, primed, position, vel, l_d, ld_d, u, q, dt_s
     """The per-leg checks in order (encoder jump, frozen encoder, soft limits, speed, tracking error).
 
     Updates ``prev_counts`` and ``frozen_since`` (6,) in place; on a breach writes
-    ``out = [code, leg, value]`` and returns True. ``u`` is only read by the caller's saturation check.
+    ``out = [code, leg, value]`` (a ``StopReason`` value) and returns True. ``u`` is only read by
+    the caller's saturation check.
     """
     if primed:
         for j in range(6):
@@ -114,106 +147,142 @@ def leg_checks(counts, prev_counts, primed, position, vel, l_d, ld_d, u, q, dt_s
     return False
 
 
-class Supervisor:
-    """Per-tick checks with preallocated state; ``check`` returns the command to write."""
+class Verdict:
+    """The supervisor's judgement, preallocated and updated in place by ``Supervisor.check``.
 
-    def __init__(self, limits: SupervisorLimits, stroke_m: tuple[float, float], peak_force_n: float,
-                 period_s: float):
+    Attributes
+    ----------
+    reason : StopReason
+        ``OK``, or why the platform must stop; latched until ``Supervisor.reset``.
+    leg : int
+        The leg concerned, 0..5, or -1.
+    value : float
+        The offending value (m, m/s, N, ms, counts: by reason; the drive's fault code for a drive fault).
+    t_s : float or None
+        Run time of the breach (s).
+    hold_force_n : (6,) float64
+        The force to write before the quick stop: the gravity load of the dynamics in use (N).
+    new : bool
+        True only on the check that found the breach: the loop acts on it then, once.
+    """
+
+    __slots__ = ("reason", "leg", "value", "t_s", "hold_force_n", "new")
+
+    def __init__(self):
+        self.hold_force_n = np.zeros(6)
+        self.clear()
+
+    def clear(self) -> None:
+        self.reason = StopReason.OK
+        self.leg = -1
+        self.value = 0.0
+        self.t_s = None
+        self.new = False
+
+    @property
+    def stop(self) -> bool:
+        """A stop is latched."""
+        return self.reason != StopReason.OK
+
+    @property
+    def text(self) -> str:
+        """``"ok"`` or ``"quick stop: leg soft limit (leg 5, 0.8)"``: the telemetry's supervisor field."""
+        if not self.stop:
+            return "ok"
+        if self.leg >= 0:
+            return f"quick stop: {self.reason.text} (leg {self.leg + 1}, {self.value:.4g})"
+        return f"quick stop: {self.reason.text} ({self.value:.4g})"
+
+    def describe(self) -> dict:
+        """``{"code", "reason", "leg" (1..6 or None), "value", "t_s"}`` for the summaries."""
+        return {"code": int(self.reason), "reason": self.reason.text, "leg": self.leg + 1 if self.leg >= 0 else None,
+                "value": self.value, "t_s": self.t_s}
+
+
+class Supervisor:
+    """Per-tick checks with preallocated state; ``check`` returns the (latched) verdict."""
+
+    def __init__(self, limits: SupervisorLimits, stroke_m: tuple[float, float], period_s: float):
         self.lim = limits
         self.lo = stroke_m[0] + limits.soft_margin_m
         self.hi = stroke_m[1] - limits.soft_margin_m
-        self.peak = float(peak_force_n)
         self.period_s = period_s
         self._prev_counts = np.zeros(6, dtype=np.int64)
         self._frozen_since = np.empty(6)
         self._sat_limit_ticks = max(1, int(round(limits.saturation_s / period_s)))
         self._out = np.zeros(3)
         self._last_misses = 0
+        self.verdict = Verdict()
         self.breaches = 0
-        self.reset()
+        self.reset(0)
 
-    @property
-    def state_name(self) -> str:
-        if self.code == OK:
-            return "ok"
-        return f"quick stop: {REASONS[self.code]} (leg {self.leg + 1}, {self.value:.4g})" if self.leg >= 0 else \
-            f"quick stop: {REASONS[self.code]} ({self.value:.4g})"
+    def reset(self, deadline_misses: int) -> None:
+        """Clear a breach and the checks' memory (the drive is enabled again: ``servo_loop.rearm``).
 
-    def reset(self, loop=None) -> None:
-        """Clear a breach and the checks' memory (``servo_loop.rearm``: the drive is enabled again)."""
-        self.code = OK
-        self.leg = -1
-        self.value = 0.0
-        self.t_breach = None
+        ``deadline_misses``: the loop's total so far; only misses after it count.
+        """
+        self.verdict.clear()
         self._primed = False
         self._frozen_since[:] = np.nan
         self._sat_ticks = 0  # consecutive ticks whose previous command the drive clipped
-        self._stopping = False
-        if loop is not None:
-            self._last_misses = loop.stats.deadline_misses
+        self._last_misses = deadline_misses
 
-    def describe(self) -> dict:
-        return {"code": self.code, "reason": REASONS[self.code], "leg": self.leg + 1 if self.leg >= 0 else None,
-                "value": self.value, "t_s": self.t_breach}
-
-    def _breach(self, loop, code: int, leg: int, value: float, t_s: float, wake: int) -> None:
-        if self.code != OK:
-            return
-        self.code, self.leg, self.value, self.t_breach = code, leg, float(value), t_s
+    def _breach(self, reason: int, leg: int, value: float, t_s: float, hold_force_n: np.ndarray) -> Verdict:
+        v = self.verdict
+        v.reason, v.leg, v.value, v.t_s, v.new = StopReason(reason), leg, float(value), t_s, True
+        v.hold_force_n[:] = hold_force_n
         self.breaches += 1
-        if loop.drive.state == DriveState.OPERATION_ENABLED:
-            # hand the drive a sane holding force first (the gravity load of the dynamics in use):
-            # its quick-stop loop starts from the last command, which may be the faulty one
-            loop.drive.write(loop.dyn.G, wake)
-            loop.drive.quick_stop(wake)
-        self._stopping = True
+        return v
 
-    def check(self, loop, k: int, wake: int, u: np.ndarray) -> np.ndarray:
-        """Run the checks; on a breach command the quick stop (the drive then ignores ``u``)."""
-        if self._stopping:
-            if loop.drive.state in (DriveState.SWITCH_ON_DISABLED, DriveState.FAULT):
-                rearm = loop.rearm
-                if rearm is not None and rearm.active:
-                    return u  # holding or enabling again (servo_loop.rearm)
-                if rearm is not None and rearm.allowed():
-                    rearm.begin((wake - loop.t0_ns) * 1e-9, self.t_breach, self.describe())
-                    return u
-                loop.stop_requested = True
-                loop.stats.stopped_reason = f"supervisor: {self.state_name}"
-            return u
-        if not self.lim.enabled:
-            return u
-        L = self.lim
-        t_s = (wake - loop.t0_ns) * 1e-9
-        drive = loop.drive
-        if drive.state in (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE):
-            self._breach(loop, 1, -1, float(drive.fault_code), t_s, wake)
-            return u
-        misses = loop.stats.deadline_misses - self._last_misses
-        self._last_misses = loop.stats.deadline_misses
-        if misses > L.max_consecutive_misses:
-            self._breach(loop, 2, -1, misses, t_s, wake)
-            return u
-        s = loop.sample
-        if leg_checks(s.counts, self._prev_counts, self._primed, s.position_m, loop.vel.v, loop.l_d, loop.ld_d, u,
-                      drive.metres_per_count, max(loop.vel_dt_s, self.period_s), t_s, self.lo, self.hi,
-                      L.max_leg_speed_mps, L.max_tracking_error_m, L.frozen_encoder_s, L.frozen_min_rate_mps,
-                      self._frozen_since, self._out):
-            self._breach(loop, int(self._out[0]), int(self._out[1]), float(self._out[2]), t_s, wake)
-            return u
+    def check(self, t_s: float, counts: np.ndarray, position_m: np.ndarray, rates_mps: np.ndarray,
+              l_d: np.ndarray, ld_d: np.ndarray, u: np.ndarray, dt_s: float, drive_state: DriveState,
+              fault_code: int, last_write_status: int, snapshot_age_ms: float, deadline_misses: int,
+              metres_per_count: float, hold_force_n: np.ndarray) -> Verdict:
+        """Judge one tick; returns the verdict (``verdict.new`` when this check found the breach).
+
+        Parameters
+        ----------
+        t_s : run time (s). counts : (6,) int64 encoder counts. position_m, rates_mps : (6,) measured
+        leg lengths (m) and rates (m/s). l_d, ld_d : (6,) desired lengths and rates. u : (6,) the
+        command about to be written (N). dt_s : time between the last two encoder samples (s).
+        drive_state, fault_code : the drive's. last_write_status : ``Status`` bits of the previous
+        write. snapshot_age_ms : age of the dynamics in use (ms). deadline_misses : the loop's total.
+        metres_per_count : the encoders' resolution (m). hold_force_n : (6,) the gravity load of the
+        dynamics in use (N), written before a quick stop.
+
+        Once a stop is latched the checks do not run again until ``reset``; the latched verdict
+        is returned with ``new`` False.
+        """
+        v = self.verdict
+        if v.reason != StopReason.OK:
+            v.new = False
+            return v
+        lim = self.lim
+        if not lim.enabled:
+            return v
+        if drive_state in _FAULTED:
+            return self._breach(StopReason.DRIVE_FAULT, -1, float(fault_code), t_s, hold_force_n)
+        misses = deadline_misses - self._last_misses
+        self._last_misses = deadline_misses
+        if misses > lim.max_consecutive_misses:
+            return self._breach(StopReason.CONSECUTIVE_MISSES, -1, misses, t_s, hold_force_n)
+        out = self._out
+        if leg_checks(counts, self._prev_counts, self._primed, position_m, rates_mps, l_d, ld_d, u, metres_per_count,
+                      max(dt_s, self.period_s), t_s, self.lo, self.hi, lim.max_leg_speed_mps, lim.max_tracking_error_m,
+                      lim.frozen_encoder_s, lim.frozen_min_rate_mps, self._frozen_since, out):
+            return self._breach(int(out[0]), int(out[1]), float(out[2]), t_s, hold_force_n)
         self._primed = True
         # Counted in ticks, not wall time: after a stall of the machine the controller catches up
         # with a burst of large commands, and the stall itself (one held command) is not sustained
-        # control effort. Measured in a soak: a 76 ms stall with one clipped command before and
-        # after it read as 80 ms of saturation.
-        if loop.last_write_status & _LIMITED:  # the drive clipped the previous command
+        # control effort (in wall time, one stall between two clipped commands read as a long
+        # saturation: docs/experiments.md, the soak).
+        if last_write_status & _LIMITED:  # the drive clipped the previous command
             self._sat_ticks += 1
             if self._sat_ticks > self._sat_limit_ticks:
-                self._breach(loop, 8, int(np.argmax(np.abs(u))), float(np.abs(u).max()), t_s, wake)
-                return u
+                return self._breach(StopReason.FORCE_SATURATION, int(np.argmax(np.abs(u))), float(np.abs(u).max()),
+                                    t_s, hold_force_n)
         else:
             self._sat_ticks = 0
-        age_ms = (s.sample_time_ns - loop.dyn.state_sample_time_ns) * 1e-6
-        if age_ms > L.max_snapshot_age_ms:
-            self._breach(loop, 9, -1, age_ms, t_s, wake)
-        return u
+        if snapshot_age_ms > lim.max_snapshot_age_ms:
+            return self._breach(StopReason.SNAPSHOT_AGE, -1, snapshot_age_ms, t_s, hold_force_n)
+        return v

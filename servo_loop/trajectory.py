@@ -1,4 +1,4 @@
-"""Command trajectories: the paper's eq. (21), CSV files of timed poses, Python callables.
+"""Command trajectories: the paper's eq. (21), the aggressive workspace motion, CSV files of timed poses, callables.
 
 A pose trajectory gives the pose offset from home and its first two time derivatives
 (``[x, y, z]`` in m, ``[alpha, beta, gamma]`` in rad, Euler angle rates), analytically. The
@@ -18,7 +18,8 @@ from typing import Callable
 
 import numpy as np
 
-from spm_model import ParameterError, PlatformModel
+from spm_model import OptionError, PlatformModel
+from spm_model.argcheck import Spec
 from spm_model import kinematics as kin
 
 CSV_HEADER = ("t", "x", "y", "z", "alpha", "beta", "gamma")
@@ -45,7 +46,7 @@ class PaperTrajectory(PoseTrajectory):
 
     def __init__(self, duration_s: float = 10.0):
         if not 0 < duration_s <= 10.0:
-            raise ParameterError("--duration", duration_s, "the paper's trajectory (21) is defined for 0 < t <= 10 s; "
+            raise OptionError("--duration", duration_s, "the paper's trajectory (21) is defined for 0 < t <= 10 s; "
                                                            "use --trajectory aggressive or a CSV for longer runs")
         self.duration_s = float(duration_s)
 
@@ -81,28 +82,6 @@ class PaperTrajectory(PoseTrajectory):
         X[:, 4], Xd[:, 4], Xdd[:, 4] = ramp_sin(4.0 * d2r, 0.86 * pi)
         X[:, 5], Xd[:, 5], Xdd[:, 5] = ramp_sin(5.0 * d2r, 0.74 * pi)
         return X, Xd, Xdd
-
-
-class SinusoidTrajectory(PoseTrajectory):
-    """A sum of ramped-in sinusoids per coordinate: ``amp (1 - e^{-t/tau}) sin(2 pi f t + phase)``."""
-
-    def __init__(self, name: str, amplitudes, frequencies_hz, phases_rad, duration_s: float, ramp_tau_s: float = 0.3):
-        self.name = name
-        self.amp = np.asarray(amplitudes, dtype=float)
-        self.w = 2 * math.pi * np.asarray(frequencies_hz, dtype=float)
-        self.ph = np.asarray(phases_rad, dtype=float)
-        self.duration_s = float(duration_s)
-        self.tau = float(ramp_tau_s)
-
-    def evaluate(self, t):
-        t = np.asarray(t, dtype=float)[:, None]
-        a = 1.0 - np.exp(-t / self.tau)
-        ad = np.exp(-t / self.tau) / self.tau
-        add = -ad / self.tau
-        s, c = np.sin(self.w * t + self.ph), np.cos(self.w * t + self.ph)
-        w = self.w
-        return (self.amp * a * s, self.amp * (ad * s + a * w * c),
-                self.amp * (add * s + 2 * ad * w * c - a * w * w * s))
 
 
 class AggressiveTrajectory(PoseTrajectory):
@@ -196,15 +175,15 @@ class CsvTrajectory(PoseTrajectory):
     def _read(p: Path) -> np.ndarray:
         opt = "--trajectory"
         if not p.is_file():
-            raise ParameterError(opt, str(p), "must be 'paper', 'aggressive' or an existing CSV file")
+            raise OptionError(opt, str(p), "must be 'paper', 'aggressive' or an existing CSV file")
         with p.open(newline="") as f:
             reader = csv.reader(f)
             try:
                 header = [h.strip() for h in next(reader)]
             except StopIteration:
-                raise ParameterError(opt, str(p), "is empty; expected header t,x,y,z,alpha,beta,gamma") from None
+                raise OptionError(opt, str(p), "is empty; expected header t,x,y,z,alpha,beta,gamma") from None
             if tuple(header) != CSV_HEADER:
-                raise ParameterError(opt, str(p), f"header {','.join(header)!r} must be t,x,y,z,alpha,beta,gamma")
+                raise OptionError(opt, str(p), f"header {','.join(header)!r} must be t,x,y,z,alpha,beta,gamma")
             vals = []
             for lineno, row in enumerate(reader, start=2):
                 if not row or all(not c.strip() for c in row):
@@ -212,15 +191,15 @@ class CsvTrajectory(PoseTrajectory):
                 try:
                     r = [float(c) for c in row]
                 except ValueError:
-                    raise ParameterError(opt, str(p), f"line {lineno}: {row!r} is not 7 numbers") from None
+                    raise OptionError(opt, str(p), f"line {lineno}: {row!r} is not 7 numbers") from None
                 if len(r) != 7 or not all(math.isfinite(v) for v in r):
-                    raise ParameterError(opt, str(p), f"line {lineno}: needs 7 finite numbers")
+                    raise OptionError(opt, str(p), f"line {lineno}: needs 7 finite numbers")
                 vals.append(r)
         a = np.array(vals)
         if a.shape[0] < 2:
-            raise ParameterError(opt, str(p), "needs at least two timed poses")
+            raise OptionError(opt, str(p), "needs at least two timed poses")
         if a[0, 0] != 0.0 or np.any(np.diff(a[:, 0]) <= 0):
-            raise ParameterError(opt, str(p), "times must start at 0 and strictly increase")
+            raise OptionError(opt, str(p), "times must start at 0 and strictly increase")
         return a
 
     def evaluate(self, t):
@@ -262,12 +241,9 @@ def trajectory_from_option(value: str, duration_s: float | None = None) -> PoseT
         return aggressive_trajectory(d)
     if value.startswith("aggressive:"):
         allowed = "aggressive:F needs a frequency F in (0, 1.2] Hz (1.2 is the default; faster exceeds the drive)"
-        try:
-            f = float(value.split(":", 1)[1])
-        except ValueError:
-            raise ParameterError("--trajectory", value, allowed) from None
-        if not (math.isfinite(f) and 0 < f <= 1.2):
-            raise ParameterError("--trajectory", value, allowed)
+        _, (f,) = Spec("--trajectory", {"aggressive": ("F",)}, allowed).parse(value)
+        if not 0 < f <= 1.2:
+            raise OptionError("--trajectory", value, allowed)
         t = AggressiveTrajectory(d, frequency_hz=f)
         t.name = value
         return t
@@ -311,7 +287,7 @@ def sample_legs(traj: PoseTrajectory, model: PlatformModel, period_s: float, dur
     t = np.arange(n) * period_s
     X, Xd, Xdd = traj.evaluate(t)
     if not (np.all(np.isfinite(X)) and np.all(np.isfinite(Xd)) and np.all(np.isfinite(Xdd))):
-        raise ParameterError("--trajectory", traj.name, "produced non-finite poses or derivatives")
+        raise OptionError("--trajectory", traj.name, "produced non-finite poses or derivatives")
     pose = X + model.home
     l = np.empty((n, 6))
     ld = np.empty((n, 6))
@@ -326,7 +302,7 @@ def sample_legs(traj: PoseTrajectory, model: PlatformModel, period_s: float, dur
     if bad.any():
         k, leg = map(int, np.argwhere(bad)[0])
         where = "the stroke" if margin_m == 0 else f"the stroke less the {margin_m * 1e3:g} mm soft margin"
-        raise ParameterError(
+        raise OptionError(
             "--trajectory", traj.name,
             f"leaves {where} at t = {t[k]:.3f} s: leg {leg + 1} length {l[k, leg]:.5f} m outside "
             f"[{lmin:.5f}, {lmax:.5f}] m")

@@ -10,8 +10,8 @@ died, or its link did), ``server_lost`` tells the loop to fall back at once inst
 for the snapshot age, and the gate forgets the lost server's sequence numbers so that a
 restarted one is taken up. Every payload that arrives on the snapshot key is also counted, by a
 second subscriber on a ring of ``COUNT_DEPTH`` drained every tick (no Python callback either: a
-callback takes the GIL from a zenoh thread, and measured here it stalled the loop for up to
-200 ms at the start of runs): ``superseded = arrived - offered`` is what the snapshot ring
+callback takes the GIL from a zenoh thread and can stall the loop, docs/architecture.md):
+``superseded = arrived - offered`` is what the snapshot ring
 overwrote (more than ``ring_depth`` payloads between two ticks, or before the loop started),
 so every arrival is accounted for as accepted, rejected with a reason, or superseded.
 """
@@ -21,35 +21,62 @@ from __future__ import annotations
 import zenoh
 
 from protocol.codec import ServoStateEncoder
-from protocol.gate import SnapshotGate
+from protocol.gate import REJECTION_REASONS, SnapshotGate
 from protocol.keys import Keys
-
+from protocol.link import DynamicsLink
+from protocol.messages import DynamicsSnapshot, ServoState
 
 COUNT_DEPTH = 4096  # arrivals counted exactly while fewer than this arrive between two ticks
 
 
-class ZenohLink:
-    """``poll(now_ns, state) -> snapshot | None`` and ``publish(state, now_ns)`` over a zenoh session."""
+class ZenohLink(DynamicsLink):
+    """The real dynamics server over a zenoh session (``protocol.link.DynamicsLink``).
+
+    Declares its publisher and subscribers on construction and undeclares them in ``close``
+    (or at the end of a ``with`` block); the session itself belongs to the caller.
+    """
+
+    name = "zenoh"
 
     def __init__(self, session: zenoh.Session, keys: Keys, run_id: int, ring_depth: int = 8):
         self.session = session
         self.keys = keys
         self.gate = SnapshotGate(run_id)
-        self.pub = session.declare_publisher(keys.servo_state, express=True, priority=zenoh.Priority.REAL_TIME,
-                                             congestion_control=zenoh.CongestionControl.DROP)
         self.ring_depth = ring_depth
-        self.sub = session.declare_subscriber(keys.snapshot, zenoh.handlers.RingChannel(ring_depth))
-        self.alive_sub = session.liveliness().declare_subscriber(keys.alive_dynamics, zenoh.handlers.FifoChannel(64),
-                                                                 history=True)
+        self._handles = []
+        self._closed = False
+        try:
+            self.pub = self._keep(session.declare_publisher(keys.servo_state, express=True,
+                                                            priority=zenoh.Priority.REAL_TIME,
+                                                            congestion_control=zenoh.CongestionControl.DROP))
+            self.sub = self._keep(session.declare_subscriber(keys.snapshot, zenoh.handlers.RingChannel(ring_depth)))
+            self.alive_sub = self._keep(session.liveliness().declare_subscriber(
+                keys.alive_dynamics, zenoh.handlers.FifoChannel(64), history=True))
+            self._count_sub = self._keep(session.declare_subscriber(keys.snapshot,
+                                                                    zenoh.handlers.RingChannel(COUNT_DEPTH)))
+        except BaseException:
+            self.close()
+            raise
         self.arrived = 0
-        self._count_sub = session.declare_subscriber(keys.snapshot, zenoh.handlers.RingChannel(COUNT_DEPTH))
-        self.server_alive = False
-        self.server_lost = False  # the server's token went away since the last accepted snapshot
+        self._alive = False
+        self._lost = False  # the server's token went away since the last accepted snapshot
         self.server_losses = 0
         self.liveliness_events = 0
         self._encode = ServoStateEncoder()
         self.published = 0
         self.publish_errors = 0
+
+    def _keep(self, handle):
+        self._handles.append(handle)
+        return handle
+
+    @property
+    def server_alive(self) -> bool:
+        return self._alive
+
+    @property
+    def server_lost(self) -> bool:
+        return self._lost
 
     def _count_arrivals(self) -> None:
         s = self._count_sub.try_recv()
@@ -70,23 +97,28 @@ class ZenohLink:
         c["liveliness_events"] = self.liveliness_events
         return c
 
-    def start(self, now_ns: int) -> None:
-        self._drain_liveliness()
+    def rejected(self) -> dict:
+        """Rejected snapshots by reason, only the reasons that occurred (for telemetry)."""
+        return {k: int(v) for k, v in self.gate.counts.items() if v and k in REJECTION_REASONS}
 
-    def _drain_liveliness(self) -> None:
+    def start(self, now_ns: int) -> None:
+        self.drain_liveliness()
+
+    def drain_liveliness(self) -> None:
+        """Take in the server's liveliness events (also called by the process while it waits to start)."""
         ev = self.alive_sub.try_recv()
         while ev is not None:
             self.liveliness_events += 1
             alive = ev.kind == zenoh.SampleKind.PUT
-            if self.server_alive and not alive:
-                self.server_lost = True
+            if self._alive and not alive:
+                self._lost = True
                 self.server_losses += 1
-                self.gate.last_seq = None  # a restarted server starts a new sequence
-            self.server_alive = alive
+                self.gate.forget_sequence()  # a restarted server starts a new sequence
+            self._alive = alive
             ev = self.alive_sub.try_recv()
 
-    def poll(self, now_ns: int, state):
-        self._drain_liveliness()
+    def poll(self, now_ns: int, state: ServoState) -> DynamicsSnapshot | None:
+        self.drain_liveliness()
         self._count_arrivals()
         best = None
         for _ in range(self.ring_depth):
@@ -97,19 +129,20 @@ class ZenohLink:
             if snap is not None:
                 best = snap
         if best is not None:
-            self.server_lost = False
+            self._lost = False
         return best
 
-    def publish(self, state, now_ns: int) -> None:
+    def publish(self, state: ServoState, now_ns: int) -> None:
         try:
             self.pub.put(self._encode(state))
             self.published += 1
-        except Exception:  # noqa: BLE001 -- a failed put is counted, never raised through the loop
+        except (zenoh.ZError, ValueError):  # a failed put (or an unencodable state) is counted, never raised
             self.publish_errors += 1
 
     def close(self) -> None:
-        for h in (self.sub, self._count_sub, self.alive_sub, self.pub):
-            try:
-                h.undeclare()
-            except Exception:  # noqa: BLE001
-                pass
+        """Undeclare everything this link declared (in reverse order); safe to call twice."""
+        if self._closed:
+            return
+        self._closed = True
+        while self._handles:
+            self._handles.pop().undeclare()

@@ -1,25 +1,25 @@
-"""Parsing helpers shared by the subcommands; bad values raise ``ParameterError`` (exit code 2)."""
+"""Parsing helpers shared by the subcommands; bad values raise ``OptionError`` (exit code 2)."""
 
 from __future__ import annotations
 
 import math
 
-import numpy as np
-
-from spm_model import ParameterError
+from spm_model import OptionError
 
 
-def vector(option: str, text: str, n: int, unit: str) -> np.ndarray:
+def vector(option: str, text: str, n: int, unit: str):
     """``"a,b,c"`` to a float array of length ``n``, finite values only."""
     parts = [p.strip() for p in str(text).split(",")]
     try:
         vals = [float(p) for p in parts]
     except ValueError:
-        raise ParameterError(option, text, f"must be {n} comma-separated numbers ({unit})") from None
+        raise OptionError(option, text, f"must be {n} comma-separated numbers ({unit})") from None
     if len(vals) != n:
-        raise ParameterError(option, text, f"must be {n} comma-separated numbers ({unit}), got {len(vals)}")
+        raise OptionError(option, text, f"must be {n} comma-separated numbers ({unit}), got {len(vals)}")
     if not all(math.isfinite(v) for v in vals):
-        raise ParameterError(option, text, "must be finite numbers")
+        raise OptionError(option, text, "must be finite numbers")
+    import numpy as np
+
     return np.array(vals)
 
 

@@ -12,9 +12,7 @@ import json
 import math
 import sys
 
-import numpy as np
-
-from spm_model import ParameterError
+from spm_model import SetupError, ValidationError
 
 from . import commands
 
@@ -28,6 +26,8 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def _jsonable(o):
+    import numpy as np
+
     if isinstance(o, dict):
         return {str(k): _jsonable(v) for k, v in o.items()}
     if isinstance(o, (list, tuple)):
@@ -67,7 +67,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args._cmd.run(args) or 0)
-    except ParameterError as e:
+    except (ValidationError, SetupError) as e:
         sys.stderr.write(f"spm {args.command}: error: {e}\n")
         return 2
     except KeyboardInterrupt:

@@ -5,7 +5,18 @@ from __future__ import annotations
 import argparse
 import math
 
+from spm_model import OptionError
+
 from .args import add_json
+
+
+def limited(option: str):
+    """A number parser for a run option, with the one limit ``servo_loop.options.LIMITS`` gives it."""
+    from servo_loop.options import LIMITS
+
+    lim = LIMITS[option]
+    b = lim.bounds()
+    return _number(option, b["lo"], b["hi"], lim.unit, integer=lim.integer, lo_open=lim.lo_open)
 
 
 def _number(option: str, lo: float, hi: float, unit: str, integer: bool = False, lo_open: bool = False):
@@ -20,7 +31,7 @@ def _number(option: str, lo: float, hi: float, unit: str, integer: bool = False,
         return v
 
     parse.__name__ = option
-    parse.bounds = {"lo": lo, "hi": hi, "lo_open": lo_open, "integer": integer}  # for tests/test_bad_options.py
+    parse.bounds = {"lo": lo, "hi": hi, "lo_open": lo_open, "integer": integer}  # for tests/unit/test_bad_options.py
     return parse
 
 
@@ -36,19 +47,42 @@ def add_run_options(p) -> None:
                         "(header t,x,y,z,alpha,beta,gamma: s, m from home, deg)")
     p.add_argument("--disturbance", default="forces", metavar="forces|base-motion|none|FILE.csv",
                    help="eq. (22.a) forces at the centroid, eq. (22.b) base motion, nothing, or a CSV table")
-    p.add_argument("--duration", type=_number("--duration", 0, 3600, "s", lo_open=True), default=10.0,
+    p.add_argument("--duration", type=limited("--duration"), default=10.0,
                    help="run length in seconds (default 10, the paper's)")
-    p.add_argument("--seed", type=_number("--seed", 0, 2 ** 32 - 1, "", integer=True), default=0,
+    p.add_argument("--seed", type=limited("--seed"), default=0,
                    help="seed of every random choice (timing models, injected jitter)")
-    p.add_argument("--payload-error", type=_number("--payload-error", -0.5, 1.0, "(fraction)"), default=0.0,
+    p.add_argument("--payload-error", type=limited("--payload-error"), default=0.0,
                    help="the plant's payload is (1 + this) x what the controller believes (default 0)")
+    add_drive_options(p)
     p.add_argument("--plot", metavar="DIR", default=None, help="write the paper's Figures 4-7 as PNG files here")
     p.add_argument("--out", metavar="DIR", default=None, help="write summary.json and the per-tick record here")
     add_json(p)
+
+
+def add_drive_options(p) -> None:
+    """``--drive`` and ``--drive-option``: the drive factory and its settings (``docs/writing_a_drive.md``)."""
+    from servo_loop.options import DEFAULT_DRIVE, DRIVES
+
+    p.add_argument("--drive", default=DEFAULT_DRIVE, metavar="NAME|module:callable",
+                   help=f"the drive: {', '.join(DRIVES)} (default {DEFAULT_DRIVE}, the HIL plant), or a factory of your "
+                        "own, module:callable taking a servo_loop.drive.DriveRequest (docs/writing_a_drive.md)")
+    p.add_argument("--drive-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="a setting for the drive's factory (repeatable), e.g. channel=can0")
+
+
+def drive_options(args) -> dict:
+    """``--drive-option KEY=VALUE ...`` as a dict; a malformed or repeated key is an OptionError."""
+    out = {}
+    for item in args.drive_option or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip() or key.strip() in out:
+            raise OptionError("--drive-option", item, "must be KEY=VALUE, each KEY once")
+        out[key.strip()] = value
+    return out
 
 
 def run_fields(args) -> dict:
     """The ``RunConfig`` fields the shared options set."""
     return dict(controller=args.controller, trajectory=args.trajectory, disturbance=args.disturbance,
                 duration_s=float(args.duration), seed=int(args.seed), payload_error=float(args.payload_error),
-                out_dir=args.out, plot_dir=args.plot)
+                out_dir=args.out, plot_dir=args.plot, drive=args.drive, drive_options=drive_options(args))

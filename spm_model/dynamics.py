@@ -7,7 +7,7 @@ inertial-minus-gravity wrench through its Jacobian gives the generalised force
 
     Q(nu, nudot) = Mx(X) nudot + C(X, nu) + Gx(X)
 
-with ``Gx = Q(0, 0) = -sum J_c^T m g`` the gravity load (``+865 N`` along z at home),
+with ``Gx = Q(0, 0) = -sum J_c^T m g`` the gravity load (``+783.95 N`` along z at home),
 and the platform balances ``J^T f + w = Q`` with ``f`` the leg forces at the joints and ``w``
 the external wrench at the centroid (force in N and moment in N m, base frame). Each
 actuator adds its reflected rotor inertia and friction on the leg axis:
@@ -42,26 +42,19 @@ from .kinematics import leg_geometry, leg_jacobian, leg_velocity_terms, twist_to
 from .linalg import lu_factor, lu_inverse, lu_solve
 
 
-def _offsets(spec):
-    out, o = {}, 0
-    for name, n in spec:
-        out[name] = o
-        o += n
-    return out, o
-
-
-_O, DYN_WORK_SIZE = _offsets([
+_O, DYN_WORK_SIZE = L.work_offsets(
     ("R", 9), ("arms", 18), ("units", 18), ("lengths", 6), ("J", 36), ("A", 36), ("Jinv", 36), ("Mx", 36),
     ("T1", 36), ("Q", 6), ("C", 6), ("Gx", 6), ("ldot", 6), ("jdn", 6), ("t6", 6), ("col", 12), ("z6", 6),
     ("z3", 3), ("pas", 6), ("lacc", 6),
-])
+)
 _R, _ARMS, _UNITS, _LEN, _J, _A, _JINV, _MX = _O["R"], _O["arms"], _O["units"], _O["lengths"], _O["J"], _O["A"], \
     _O["Jinv"], _O["Mx"]
 _T1, _Q, _C, _GX, _LDOT, _JDN, _T6, _COL = _O["T1"], _O["Q"], _O["C"], _O["Gx"], _O["ldot"], _O["jdn"], _O["t6"], \
     _O["col"]
 _Z6, _Z3, _PAS, _LACC = _O["z6"], _O["z3"], _O["pas"], _O["lacc"]
 
-_RK, RK_WORK_SIZE = _offsets([("k1", 12), ("k2", 12), ("k3", 12), ("k4", 12), ("y", 12), ("dyn", DYN_WORK_SIZE)])
+_RK, RK_WORK_SIZE = L.work_offsets(("k1", 12), ("k2", 12), ("k3", 12), ("k4", 12), ("y", 12), ("dyn", DYN_WORK_SIZE))
+_RK_K1, _RK_K2, _RK_K3, _RK_K4, _RK_Y, _RK_DYN = _RK["k1"], _RK["k2"], _RK["k3"], _RK["k4"], _RK["y"], _RK["dyn"]
 
 
 @njit(cache=True, nogil=True)
@@ -473,28 +466,28 @@ def rk4_step(model, state, u, wrench, gvec, dt_s, substeps, work, piv):
     Forces, wrench and gravity vector are held over the step. ``work`` is (RK_WORK_SIZE,).
     Returns the smallest conditioning estimate seen (0.0 if a singular pose was met).
     """
-    k1 = work[0:12]
-    k2 = work[12:24]
-    k3 = work[24:36]
-    k4 = work[36:48]
-    y = work[48:60]
-    dyn = work[60:]
+    k1 = work[_RK_K1:_RK_K1 + 12]
+    k2 = work[_RK_K2:_RK_K2 + 12]
+    k3 = work[_RK_K3:_RK_K3 + 12]
+    k4 = work[_RK_K4:_RK_K4 + 12]
+    y = work[_RK_Y:_RK_Y + 12]
+    dwork = work[_RK_DYN:]
     h = dt_s / substeps
     rmin = np.inf
     for _ in range(substeps):
-        rc = state_derivative(model, state, u, wrench, gvec, k1, dyn, piv)
+        rc = state_derivative(model, state, u, wrench, gvec, k1, dwork, piv)
         rmin = min(rmin, rc)
         for k in range(12):
             y[k] = state[k] + 0.5 * h * k1[k]
-        rc = state_derivative(model, y, u, wrench, gvec, k2, dyn, piv)
+        rc = state_derivative(model, y, u, wrench, gvec, k2, dwork, piv)
         rmin = min(rmin, rc)
         for k in range(12):
             y[k] = state[k] + 0.5 * h * k2[k]
-        rc = state_derivative(model, y, u, wrench, gvec, k3, dyn, piv)
+        rc = state_derivative(model, y, u, wrench, gvec, k3, dwork, piv)
         rmin = min(rmin, rc)
         for k in range(12):
             y[k] = state[k] + h * k3[k]
-        rc = state_derivative(model, y, u, wrench, gvec, k4, dyn, piv)
+        rc = state_derivative(model, y, u, wrench, gvec, k4, dwork, piv)
         rmin = min(rmin, rc)
         for k in range(12):
             state[k] += h / 6.0 * (k1[k] + 2.0 * k2[k] + 2.0 * k3[k] + k4[k])
@@ -505,9 +498,9 @@ def rk4_step(model, state, u, wrench, gvec, dt_s, substeps, work, piv):
 def midpoint_step(model, state, u, wrench, gvec, h, work, piv):
     """One explicit midpoint (RK2) step of ``h`` seconds, in place: for segments much shorter than a
     substep (the plant's time between a tick's read and its write). ``work`` as ``rk4_step``'s."""
-    k1 = work[0:12]
-    y = work[48:60]
-    dw = work[60:]
+    k1 = work[_RK_K1:_RK_K1 + 12]
+    y = work[_RK_Y:_RK_Y + 12]
+    dw = work[_RK_DYN:]
     rc = state_derivative(model, state, u, wrench, gvec, k1, dw, piv)
     for k in range(12):
         y[k] = state[k] + 0.5 * h * k1[k]

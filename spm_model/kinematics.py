@@ -22,12 +22,16 @@ from numba import njit
 from . import layout as L
 from .linalg import lu_factor, lu_solve
 
-# Flat float work area of forward_kinematics (see FkWork)
-_FK_R, _FK_ARMS, _FK_UNITS, _FK_LEN, _FK_A, _FK_RES, _FK_DX, _FK_TRIAL, _FK_E = 0, 9, 27, 45, 51, 87, 93, 99, 105
-FK_WORK_SIZE = 114
-# Flat float work area of legs_from_pose_derivatives
-_TR_R, _TR_ARMS, _TR_UNITS, _TR_E, _TR_ED, _TR_TW, _TR_TWD, _TR_J, _TR_JDN = 0, 9, 27, 45, 54, 63, 69, 75, 111
-TRAJ_WORK_SIZE = 117
+# Flat float work area of forward_kinematics (``KinematicsWork.fk``)
+_FK, FK_WORK_SIZE = L.work_offsets(("R", 9), ("arms", 18), ("units", 18), ("len", 6), ("A", 36), ("res", 6),
+                                   ("dx", 6), ("trial", 6), ("E", 9))
+_FK_R, _FK_ARMS, _FK_UNITS, _FK_LEN, _FK_A = _FK["R"], _FK["arms"], _FK["units"], _FK["len"], _FK["A"]
+_FK_RES, _FK_DX, _FK_TRIAL, _FK_E = _FK["res"], _FK["dx"], _FK["trial"], _FK["E"]
+# Flat float work area of legs_from_pose_derivatives (``KinematicsWork.traj``)
+_TR, TRAJ_WORK_SIZE = L.work_offsets(("R", 9), ("arms", 18), ("units", 18), ("E", 9), ("Ed", 9), ("tw", 6),
+                                     ("twd", 6), ("J", 36), ("jdn", 6))
+_TR_R, _TR_ARMS, _TR_UNITS, _TR_E, _TR_ED = _TR["R"], _TR["arms"], _TR["units"], _TR["E"], _TR["Ed"]
+_TR_TW, _TR_TWD, _TR_J, _TR_JDN = _TR["tw"], _TR["twd"], _TR["J"], _TR["jdn"]
 
 
 @njit(cache=True, nogil=True)

@@ -1,7 +1,8 @@
-"""Index layout of the flat float64 model vector read by every numba kernel.
+"""Index layout of the flat float64 model vector read by every numba kernel, and of the kernels' work areas.
 
 ``PlatformParams.model_vector()`` packs the parameter set; the kernels read it by these
 constant offsets (numba folds module-level integers into the compiled code).
+``work_offsets`` lays out every flat work area of the project's kernels the same way.
 """
 
 BASE = 0  # 18: base joint centres in {B}, (6, 3) row-major, m
@@ -26,3 +27,20 @@ L_MIN = 62  # stroke minimum leg length, m
 L_MAX = 63  # stroke maximum leg length, m
 HOME = 64  # 6: home pose [x, y, z, alpha, beta, gamma], m and rad
 SIZE = 70
+
+
+def work_offsets(*fields: tuple[str, int]) -> tuple[dict[str, int], int]:
+    """Offsets of named consecutive blocks in one flat float64 work area, and its total size.
+
+    ``work_offsets(("R", 9), ("arms", 18))`` gives ``({"R": 0, "arms": 9}, 27)``. Every kernel
+    work area in the project is laid out by this one function, never numbered by hand; the
+    kernels read the offsets as module-level integers, which numba folds into the compiled code.
+    """
+    out: dict[str, int] = {}
+    o = 0
+    for name, n in fields:
+        if name in out or n <= 0:
+            raise ValueError(f"work area block {name!r}: names must be unique and sizes > 0")
+        out[name] = o
+        o += n
+    return out, o

@@ -1,7 +1,9 @@
-"""A convenience facade over the kernels: the constant model plus its work area, for off-loop use.
+"""The constant model plus its work area: a facade over the kernels for off-loop use, and the maker of its Data.
 
 The 1 ms loop and the dynamics server call the kernels directly with their own buffers;
-this class is for tools, tests, trajectory preparation and the CLI, and returns fresh arrays.
+this class is for tools, tests, trajectory preparation, start-up and fallback dynamics and
+the CLI. ``create_data`` makes the preallocated ``DynamicsData`` that the terms travel in
+(pinocchio's Model/Data split); ``joint_dynamics`` fills one (a new one unless given).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import numpy as np
 
 from . import dynamics as dyn
 from . import kinematics as kin
+from .data import DynamicsData
 from .params import PlatformParams, default_params
 
 FK_TOL_M = 1e-10
@@ -37,15 +40,6 @@ class FKResult:
     iterations: int
     residual_m: float
     converged: bool
-
-
-@dataclass(frozen=True)
-class JointDynamics:
-    M: np.ndarray  # (6, 6) kg
-    V: np.ndarray  # (6,) N
-    G: np.ndarray  # (6,) N
-    J: np.ndarray  # (6, 6) leg Jacobian
-    rcond: float
 
 
 class PlatformModel:
@@ -96,13 +90,27 @@ class PlatformModel:
     def _g(self, gvec):
         return self.gravity if gvec is None else np.asarray(gvec, dtype=float)
 
-    def joint_dynamics(self, pose, twist=None, gvec=None) -> JointDynamics:
+    def create_data(self) -> DynamicsData:
+        """A new :class:`spm_model.data.DynamicsData`: the preallocated buffers of the terms (the model's 'Data')."""
+        return DynamicsData()
+
+    def joint_dynamics(self, pose, twist=None, gvec=None, out: DynamicsData | None = None) -> DynamicsData:
+        """``M``, ``V``, ``G``, ``J`` of eq. (1) at ``pose`` and ``twist`` (default at rest), into ``out``.
+
+        ``out`` (default: a new ``DynamicsData``) gets the terms, the pose and twist they belong
+        to, and ``rcond`` (0 at a singular pose, where the terms are not valid). Returns ``out``.
+        """
         w = self._dw
-        tw = np.zeros(6) if twist is None else np.asarray(twist, dtype=float)
-        M, V, G, J = np.empty((6, 6)), np.empty(6), np.empty(6), np.empty((6, 6))
-        rc = dyn.joint_space_dynamics(self.vector, np.asarray(pose, float), tw, self._g(gvec), M, V, G, J, w.dyn,
-                                      w.piv)
-        return JointDynamics(M, V, G, J, float(rc))
+        d = out if out is not None else DynamicsData()
+        d.pose[:] = pose
+        if twist is None:
+            d.twist[:] = 0.0
+        else:
+            d.twist[:] = twist
+        d.rcond = float(dyn.joint_space_dynamics(self.vector, d.pose, d.twist, self._g(gvec), d.M, d.V, d.G, d.J,
+                                                 w.dyn, w.piv))
+        d.fk_iterations, d.fk_residual_m, d.fk_converged = 0, 0.0, True
+        return d
 
     def inverse_dynamics(self, pose, twist, twist_rate, wrench=None, gvec=None) -> np.ndarray:
         u = np.empty(6)

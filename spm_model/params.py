@@ -1,6 +1,6 @@
 """The platform's typed, frozen, validated parameter set: geometry, rigid bodies, actuators.
 
-Frames and conventions (written once here, tested in ``tests/test_frames.py``):
+Frames and conventions (written once here, tested in ``tests/unit/test_frames.py``):
 
 * **Base frame** ``{B}``: origin at the centre of the base joint circle, in the plane of the
   base U-joint centres; ``z`` up (against gravity); ``x`` along the bisector of the base
@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import ParameterError
+
 EULER_CONVENTION = (
     "R = Rz(gamma) @ Ry(beta) @ Rx(alpha): extrinsic rotations about the base frame's "
     "x (alpha, roll), then y (beta, pitch), then z (gamma, yaw)"
@@ -38,14 +40,6 @@ POSE_NAMES = ("x", "y", "z", "alpha", "beta", "gamma")
 STANDARD_GRAVITY_MPS2 = 9.80665
 
 
-class ParameterError(ValueError):
-    """An invalid model parameter; the message names the parameter, its value and what is allowed."""
-
-    def __init__(self, name: str, value, allowed: str):
-        self.name = name
-        self.value = value
-        self.allowed = allowed
-        super().__init__(f"parameter {name} = {value!r}: {allowed}")
 
 
 def _finite(name: str, value, *, positive: bool = False, nonneg: bool = False) -> float:

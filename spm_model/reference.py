@@ -2,7 +2,7 @@
 
 Each function computes what its kernel computes, in matrix form (explicit body Jacobians,
 ``np.linalg``), so that a coding slip in the hand-expanded kernels shows up as a mismatch in
-``tests/test_kernels_vs_reference.py``. ``spm bench`` times both.
+``tests/unit/test_kernels_vs_reference.py``. ``spm bench`` times both.
 """
 
 from __future__ import annotations

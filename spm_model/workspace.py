@@ -74,7 +74,3 @@ def single_dof_limits(params: PlatformParams) -> dict[str, tuple[float, float]]:
         out[name] = (math.degrees(lo), math.degrees(hi))
     return out
 
-
-def table1_deviation(limits: dict[str, tuple[float, float]]) -> dict[str, tuple[float, float]]:
-    """Signed deviation of each limit from Table 1 (same units)."""
-    return {k: (limits[k][0] - TABLE_1[k][0], limits[k][1] - TABLE_1[k][1]) for k in TABLE_1}

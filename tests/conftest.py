@@ -1,11 +1,17 @@
-"""Shared fixtures and hypothesis strategies; every test is seeded and deterministic."""
+"""Shared fixtures, the hypothesis profile, and the split of the suite; every test is seeded and deterministic.
+
+``tests/unit``: deterministic tests (virtual time; in-process zenoh sessions and short-lived CLI
+subprocesses at most). ``tests/system``: the real-time tests that start the servo, the dynamics
+server or a launch, marked ``realtime`` here. ``make test-fast`` runs the first, ``make test``
+both. Support code lives in ``tests.support``.
+"""
 
 from __future__ import annotations
 
-import numpy as np
+from pathlib import Path
+
 import pytest
 from hypothesis import HealthCheck, settings
-from hypothesis import strategies as st
 
 from spm_model import PlatformModel
 
@@ -14,30 +20,15 @@ settings.register_profile("project", derandomize=True, database=None, deadline=N
 settings.load_profile("project")
 
 _MODEL = PlatformModel()
-# a box of pose offsets (m, rad) that mostly stays inside the stroke; strategies filter the rest
-POSE_SPAN = np.array([0.07, 0.07, 0.035, np.radians(6), np.radians(6), np.radians(12)])
+_SYSTEM = Path(__file__).parent / "system"
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if _SYSTEM in Path(str(item.fspath)).parents:
+            item.add_marker(pytest.mark.realtime)
 
 
 @pytest.fixture(scope="session")
 def model() -> PlatformModel:
     return _MODEL
-
-
-@st.composite
-def poses(draw, span=POSE_SPAN):
-    """Absolute poses inside the workspace (every leg inside the stroke)."""
-    f = np.array([draw(st.floats(-1.0, 1.0)) for _ in range(6)])
-    pose = _MODEL.home + f * span
-    if _MODEL.ik(pose).violations:
-        # scale back towards home until inside; keeps the draw useful instead of rejecting it
-        for s in (0.7, 0.5, 0.3, 0.1):
-            pose = _MODEL.home + s * f * span
-            if not _MODEL.ik(pose).violations:
-                break
-    return pose
-
-
-@st.composite
-def twists(draw, lin=0.4, ang=1.5):
-    """Twists [v, omega] up to 0.4 m/s and 1.5 rad/s per component."""
-    return np.array([draw(st.floats(-lin, lin)) for _ in range(3)] + [draw(st.floats(-ang, ang)) for _ in range(3)])

@@ -15,11 +15,12 @@ class Demo:
     help = "run the main job (what make demo runs): spm launch of the paper's experiment, human-readable summary"
 
     def add_arguments(self, p):
-        from ..run_args import _number
+        from ..run_args import add_drive_options, limited
 
-        p.add_argument("--duration", type=_number("--duration", 0, 86400, "s", lo_open=True), default=10.0,
+        p.add_argument("--duration", type=limited("--duration"), default=10.0,
                        help="run length in seconds (default 10)")
-        p.add_argument("--attempts", type=_number("--attempts", 1, 10, "", integer=True), default=3,
+        add_drive_options(p)
+        p.add_argument("--attempts", type=limited("--attempts"), default=3,
                        help="runs at most, while a stall of this machine makes the supervisor stop the platform "
                             "(each such run is reported and its run directory kept; default 3, 1: never repeat)")
 
@@ -34,7 +35,9 @@ class Demo:
 
         if launch is None:
             from experiments.launch import launch
-        opts = LaunchOptions(duration_s=float(args.duration))
+        from ..run_args import drive_options
+
+        opts = LaunchOptions(duration_s=float(args.duration), drive=args.drive, drive_options=drive_options(args))
         RunSetup(opts)  # the trajectory over the run, validated before anything is printed or started
         print("spm demo: the paper's experiment (trajectory 21, disturbance 22.a, enhanced SMC, 64 kg) on the "
               "two-process system: a 1 ms servo and a 2-3 ms dynamics server over zenoh.\n", flush=True)

@@ -2,11 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
-
-from spm_model import POSE_NAMES, PlatformModel, default_params, offset_pose_to_absolute
-from spm_model.workspace import TABLE_1, TOLERANCE, single_dof_limits
-
 from ..args import add_json, vector
 
 
@@ -18,6 +13,9 @@ class Workspace:
         add_json(p)
 
     def run(self, args):
+        from spm_model import default_params
+        from spm_model.workspace import TABLE_1, TOLERANCE, single_dof_limits
+
         from ..main import emit_json
 
         lim = single_dof_limits(default_params())
@@ -36,6 +34,9 @@ class Workspace:
 
 
 def workspace_table(lim) -> str:
+    from spm_model import POSE_NAMES
+    from spm_model.workspace import TABLE_1
+
     rows = ["DOF     model min   model max   Table 1 min  Table 1 max   unit"]
     for k in POSE_NAMES:
         unit = "m" if k in "xyz" else "deg"
@@ -53,6 +54,8 @@ class Geometry:
         add_json(p)
 
     def run(self, args):
+        from spm_model import default_params
+
         from ..main import emit_json
 
         d = default_params().to_dict()
@@ -77,6 +80,10 @@ class Model:
         add_json(p)
 
     def run(self, args):
+        import numpy as np
+
+        from spm_model import POSE_NAMES, PlatformModel, offset_pose_to_absolute
+
         from ..main import emit_json
 
         offset = vector("--pose", args.pose, 6, "m and degrees")
@@ -86,9 +93,9 @@ class Model:
         ik = m.ik(pose)
         d = m.joint_dynamics(pose, twist)
         if d.rcond == 0.0:
-            from spm_model import ParameterError
+            from spm_model import OptionError
 
-            raise ParameterError("--pose", args.pose, "is a singular configuration of the platform")
+            raise OptionError("--pose", args.pose, "is a singular configuration of the platform")
         ldot, _ = m.leg_rates(pose, twist)
         out = {
             "pose_offset": dict(zip(POSE_NAMES, offset.tolist())),

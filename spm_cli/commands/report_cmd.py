@@ -26,12 +26,12 @@ class Report:
         if args.out is not None:  # the HTML's directory is created: no file may be in its way
             from pathlib import Path
 
-            from spm_model import ParameterError
+            from spm_model import OptionError
 
             for parent in Path(args.out).parents:
                 if parent.exists():
                     if not parent.is_dir():
-                        raise ParameterError("--out", args.out, f"must be a file name in a directory "
+                        raise OptionError("--out", args.out, f"must be a file name in a directory "
                                                                 f"({str(parent)!r} is a file)")
                     break
         out = write_report(args.dir, args.out, replot=args.replot)

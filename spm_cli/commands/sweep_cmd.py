@@ -6,7 +6,7 @@ import math
 import time
 from pathlib import Path
 
-from spm_model import ParameterError
+from spm_model import OptionError
 
 from ..args import add_json
 from ..run_args import _number
@@ -16,16 +16,16 @@ def _floats(option, text):
     try:
         vals = tuple(float(x) for x in text.split(",") if x.strip())
     except ValueError:
-        raise ParameterError(option, text, "must be comma-separated numbers") from None
+        raise OptionError(option, text, "must be comma-separated numbers") from None
     if not vals or not all(math.isfinite(v) for v in vals):
-        raise ParameterError(option, text, "must be comma-separated finite numbers (at least one)")
+        raise OptionError(option, text, "must be comma-separated finite numbers (at least one)")
     return vals
 
 
 def _names(option, text):
     names = tuple(x.strip() for x in text.split(",") if x.strip())
     if not names:
-        raise ParameterError(option, text, "must be a comma list of at least one name")
+        raise OptionError(option, text, "must be a comma list of at least one name")
     return names
 
 
@@ -34,12 +34,12 @@ _LIST_OPTION = {"--controller": "--controllers", "--trajectory": "--trajectories
 
 
 def _check(fn, *a, **kw):
-    """``fn(*a, **kw)``; a ParameterError naming a single-run option is reported under the sweep's list option."""
+    """``fn(*a, **kw)``; a OptionError naming a single-run option is reported under the sweep's list option."""
     try:
         return fn(*a, **kw)
-    except ParameterError as e:
+    except OptionError as e:
         if e.name in _LIST_OPTION:
-            raise ParameterError(_LIST_OPTION[e.name], e.value, e.allowed) from None
+            raise OptionError(_LIST_OPTION[e.name], e.value, e.allowed) from None
         raise
 
 
@@ -61,7 +61,9 @@ class Sweep:
         p.add_argument("--compensation", default=None, help="comma list of none,velocity,pose")
         p.add_argument("--trace", action="append", default=[], metavar="RUN_DIR",
                        help="also replay the timing of a recorded spm launch run")
-        p.add_argument("--duration", type=_number("--duration", 0, 600, "s", lo_open=True), default=None,
+        from experiments.sweep import SWEEP_RUN_MAX_S
+
+        p.add_argument("--duration", type=_number("--duration", 0, SWEEP_RUN_MAX_S, "s", lo_open=True), default=None,
                        help="seconds per run (default 10; --quick 2)")
         p.add_argument("--real", action="store_true", help="sweep injected snapshot delay on the real two-process "
                                                            "system (each point runs in real time)")
@@ -83,7 +85,7 @@ class Sweep:
         check_dir_option("--out", args.out)
         delays = _floats("--delays", args.delays)
         if any(d < 0 for d in delays):
-            raise ParameterError("--delays", args.delays, "injected delays must be >= 0 ms")
+            raise OptionError("--delays", args.delays, "injected delays must be >= 0 ms")
         cfg = quick_config() if args.quick else SweepConfig()
         changes = {}
         # (argument, SweepConfig field, option, parser) of the comma-separated grid axes

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ..args import add_json
-from ..run_args import _number, add_run_options, run_fields
+from ..run_args import _number, add_run_options, limited, run_fields
 
 
 def launch_table(s: dict) -> str:
@@ -42,15 +42,15 @@ def add_launch_options(p) -> None:
                         "fast (ms)")
     p.add_argument("--publish-delay", default="none", help="injected delay of each snapshot at the server's publisher: "
                                                             "none, const:D, uniform:A:B, normal:MEAN:SD (ms)")
-    p.add_argument("--drop-probability", type=_number("--drop-probability", 0, 1, ""), default=0.0,
+    p.add_argument("--drop-probability", type=limited("--drop-probability"), default=0.0,
                    help="injected probability of dropping a snapshot")
     p.add_argument("--extra-compute", default="none", help="injected extra compute time per dynamics cycle (as "
                                                            "--publish-delay)")
     p.add_argument("--rt", action="store_true", help="opt-in real-time settings for the servo: SCHED_FIFO, CPU "
                                                      "affinity, mlockall, gc freeze")
-    p.add_argument("--rt-priority", type=_number("--rt-priority", 1, 99, "", integer=True), default=80)
+    p.add_argument("--rt-priority", type=limited("--rt-priority"), default=80)
     p.add_argument("--rt-cpus", default="", help="comma-separated CPUs for the servo loop with --rt")
-    p.add_argument("--spin-us", type=_number("--spin-us", 0, 1e9, "us"), default=None,
+    p.add_argument("--spin-us", type=limited("--spin-us"), default=None,
                    help="spin before each 1 ms deadline, sleep before that (default: the whole period; 300 with "
                         "--rt, where a whole-period spin would be throttled by the kernel)")
     p.add_argument("--namespace", default=None, help="zenoh key namespace (default: a fresh one per run)")
@@ -63,15 +63,15 @@ def launch_options(args):
     import os
 
     from experiments.launch import LaunchOptions
-    from spm_model import ParameterError
+    from spm_model import OptionError
 
     n = os.cpu_count() or 1
     try:
         cpus = tuple(int(c) for c in args.rt_cpus.split(",") if c.strip())
     except ValueError:
-        raise ParameterError("--rt-cpus", args.rt_cpus, f"must be comma-separated CPU numbers in 0..{n - 1}") from None
+        raise OptionError("--rt-cpus", args.rt_cpus, f"must be comma-separated CPU numbers in 0..{n - 1}") from None
     if not all(0 <= c < n for c in cpus):
-        raise ParameterError("--rt-cpus", args.rt_cpus, f"must be comma-separated CPU numbers in 0..{n - 1}")
+        raise OptionError("--rt-cpus", args.rt_cpus, f"must be comma-separated CPU numbers in 0..{n - 1}")
     return LaunchOptions(**{**run_fields(args), "dynamics_timing": args.dynamics_timing,
                             "publish_delay": args.publish_delay, "drop_probability": float(args.drop_probability),
                             "extra_compute": args.extra_compute, "rt": args.rt, "rt_priority": int(args.rt_priority),
@@ -154,7 +154,7 @@ class Monitor:
         from experiments.monitor import endpoints_of, monitor
         from protocol.keys import validate_namespace
         from protocol.zenoh_config import secure_settings
-        from spm_model import ParameterError
+        from spm_model import OptionError
 
         from ..main import emit_json
 
@@ -163,16 +163,16 @@ class Monitor:
             try:
                 eps, ns = endpoints_of(args.run_dir)
                 validate_namespace(ns)
-            except ParameterError as e:
+            except OptionError as e:
                 if e.name == "--run-dir":
                     raise
-                raise ParameterError("--run-dir", args.run_dir, f"launch.json: {e}") from None
+                raise OptionError("--run-dir", args.run_dir, f"launch.json: {e}") from None
             if args.auth_file is None:
                 args.auth_file = info["options"].get("auth_file")
         elif args.connect and args.namespace is not None:
             eps, ns = args.connect, validate_namespace(args.namespace)
         else:
-            raise ParameterError("--run-dir", None, "give --run-dir, or --connect with --namespace")
+            raise OptionError("--run-dir", None, "give --run-dir, or --connect with --namespace")
         secure_settings(args.auth_file, listen=(), connect=tuple(eps))  # endpoints and security, before connecting
         res = monitor(eps, ns, args.duration, args.json, auth_file=args.auth_file)
         if args.json:
@@ -185,18 +185,18 @@ def _launch_info(run_dir) -> dict:
     import json
     from pathlib import Path
 
-    from spm_model import ParameterError
+    from spm_model import OptionError
 
     p = Path(run_dir) / "launch.json"
     if not p.is_file():
-        raise ParameterError("--run-dir", run_dir, "must hold the launch.json of a running spm launch")
+        raise OptionError("--run-dir", run_dir, "must hold the launch.json of a running spm launch")
     try:
         d = json.loads(p.read_text())
     except (OSError, ValueError) as e:
-        raise ParameterError("--run-dir", run_dir, f"launch.json is not readable JSON ({e})") from None
+        raise OptionError("--run-dir", run_dir, f"launch.json is not readable JSON ({e})") from None
     if not (isinstance(d, dict) and isinstance(d.get("namespace"), str) and isinstance(d.get("options"), dict)
             and isinstance(d.get("endpoints", {}), dict)):
-        raise ParameterError("--run-dir", run_dir, "launch.json must be an object with namespace, endpoints and "
+        raise OptionError("--run-dir", run_dir, "launch.json must be an object with namespace, endpoints and "
                                                    "options (written by spm launch)")
     return d
 
@@ -209,7 +209,7 @@ class Soak:
     help = "run the two-process system continuously and watch memory, deadline misses and snapshot losses"
 
     def add_arguments(self, p):
-        p.add_argument("--minutes", type=_number("--minutes", 0, 1440, "min", lo_open=True), default=10.0,
+        p.add_argument("--minutes", type=limited("--minutes"), default=10.0,
                        help="how long (default 10)")
         p.add_argument("--controller", default="enhanced", choices=["conventional", "enhanced", "pid"])
         p.add_argument("--trajectory", default="aggressive:0.6",
@@ -230,16 +230,16 @@ class Soak:
         from experiments.soak import soak
         from servo_loop.run_setup import csv_option
         from servo_loop.trajectory import trajectory_from_option
-        from spm_model import ParameterError
+        from spm_model import OptionError
 
         from ..main import emit_json
 
         try:  # a trajectory that cannot run for --minutes (the paper's: 10 s) fails here, not as "--duration"
             csv_option("--trajectory", args.trajectory, trajectory_from_option, args.trajectory, args.minutes * 60.0)
-        except ParameterError as e:
+        except OptionError as e:
             if e.name != "--duration":
                 raise
-            raise ParameterError("--trajectory", args.trajectory, f"cannot run for --minutes {args.minutes:g}: "
+            raise OptionError("--trajectory", args.trajectory, f"cannot run for --minutes {args.minutes:g}: "
                                                                   f"{e.allowed}") from None
         res = soak(args.minutes, Path(args.out) if args.out else None, args.controller, args.trajectory, args.sample,
                    disturbance=args.disturbance, rearm=not args.no_rearm, log=lambda m: print(m, file=__import__("sys").stderr))

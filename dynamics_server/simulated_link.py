@@ -1,0 +1,140 @@
+"""The dynamics server's own computation under a timing model, in virtual time: ``spm simulate``'s dynamics link.
+
+It runs ``dynamics_server.compute`` on the servo's measured legs and delivers snapshots as the
+``--staleness`` model says (``dynamics_server.timing.StalenessModel``): the whole server, its
+cycle and its transport, as one deterministic, seeded timing model. It implements the servo's
+``protocol.link.DynamicsLink``, as the zenoh link to the real server does, so the same servo
+loop runs over either.
+
+Staleness is the age of the snapshot in use at a tick: the tick's sample time minus the
+sample time of the state it was computed from.
+"""
+
+from __future__ import annotations
+
+import heapq
+from typing import Protocol
+
+import numpy as np
+
+from protocol.link import DynamicsLink
+from protocol.messages import DynamicsSnapshot
+
+from .compute import DynamicsComputer
+from .timing import StalenessModel
+
+__all__ = ["SimulatedLink", "TraceSource", "StalenessModel"]
+
+
+class TraceSource(Protocol):
+    """Where ``trace:RUN_DIR`` takes its timing from (``experiments.replay.TraceSchedule`` reads it off a run)."""
+
+    max_lag: int  # the largest age, in ticks, of a snapshot the recorded run used
+
+    def source_for_tick(self, k: int) -> int | None:
+        """The tick whose state the snapshot taken at tick ``k`` came from (None: no new snapshot at ``k``)."""
+
+
+class SimulatedLink(DynamicsLink):
+    """Delivers snapshots computed from the servo's own states as the timing model says (virtual time)."""
+
+    name = "simulated"
+
+    def __init__(self, model: StalenessModel, computer: DynamicsComputer, run_id: int = 0, seed: int = 0,
+                 trace: TraceSource | None = None):
+        self.model = model
+        self.computer = computer
+        self.run_id = run_id
+        self.rng = np.random.default_rng(seed)
+        self.seq = 0
+        self.last_delivered_seq = -1
+        self._pending: list = []  # heap of (deliver_ns, seq, snapshot)
+        self._prev = None  # (seq, sample_ns, legs, rates) of the previous tick
+        self._next_ns = None  # next cycle start (pc) or next period (period)
+        self._counts = {"computed": 0, "delivered": 0, "superseded": 0, "out_of_order": 0, "fk_failed": 0}
+        self.trace = trace  # experiments.replay.TraceSchedule for trace:RUN_DIR
+        self._hist: dict = {}  # recent states by tick (trace replay)
+        self._free: list = []  # recycled snapshot objects
+        self._last = None  # the snapshot delivered at the previous poll
+
+    @property
+    def counts(self) -> dict:
+        return dict(self._counts)
+
+    def publish(self, state, now_ns: int) -> None:
+        pass  # the state was taken in poll (same tick)
+
+    def _compute(self, src, start_ns: int, deliver_ns: int) -> None:
+        seq_s, sample_ns, legs, rates = src
+        c = self.computer
+        ok = c.compute(legs, rates)
+        self._counts["computed"] += 1
+        if not ok:
+            self._counts["fk_failed"] += 1
+            return
+        # snapshots are recycled: the servo copies what it accepts, so a delivered one is free again
+        snap = self._free.pop() if self._free else DynamicsSnapshot.empty()
+        snap.run_id, snap.seq, snap.state_seq, snap.state_sample_time_ns = self.run_id, self.seq, seq_s, sample_ns
+        snap.compute_start_ns, snap.compute_end_ns, snap.publish_time_ns = start_ns, deliver_ns, deliver_ns
+        snap.set_terms(c.data)
+        snap.server_id = "sim"
+        heapq.heappush(self._pending, (deliver_ns, self.seq, snap))
+        self.seq += 1
+
+    def poll(self, now_ns: int, state):
+        m = self.model
+        cur = (state.seq, state.sample_time_ns, state.legs_m.copy(), state.leg_rates_mps.copy())
+        kind = m.kind
+        if kind == "none":
+            self._compute(cur, now_ns, now_ns)
+        elif kind == "const":
+            self._compute(cur, now_ns, cur[1] + int(round(m.a_ms * 1e6)))
+        elif kind == "uniform":
+            self._compute(cur, now_ns, cur[1] + int(round(self.rng.uniform(m.a_ms, m.b_ms) * 1e6)))
+        elif kind == "period":
+            if self._next_ns is None:
+                self._next_ns = now_ns
+            if now_ns >= self._next_ns:
+                self._compute(cur, now_ns, now_ns + int(round(m.b_ms * 1e6)))
+                p = int(round(m.a_ms * 1e6))
+                while self._next_ns <= now_ns:
+                    self._next_ns += p
+        elif kind == "pc":
+            if self._next_ns is None:
+                self._next_ns = now_ns
+            while self._next_ns <= now_ns:
+                start = self._next_ns
+                # the newest servo state at the cycle's start
+                src = cur if start >= cur[1] or self._prev is None else self._prev
+                dur = int(round(self.rng.uniform(m.a_ms, m.b_ms) * 1e6))
+                self._compute(src, start, start + dur)
+                self._next_ns = start + max(dur, 1)
+        elif kind == "trace":
+            self._hist[cur[0]] = cur
+            while len(self._hist) > self.trace.max_lag + 2:
+                self._hist.pop(next(iter(self._hist)))
+            src = self.trace.source_for_tick(state.seq)
+            if src is not None:
+                # the state of the tick the real snapshot came from, or the oldest kept before it
+                cand = [q for q in self._hist if q <= src]
+                self._compute(self._hist[max(cand)] if cand else self._hist[next(iter(self._hist))], now_ns, now_ns)
+        self._prev = cur
+        if self._last is not None:  # the servo has copied it by now
+            self._free.append(self._last)
+            self._last = None
+        best = None
+        while self._pending and self._pending[0][0] <= now_ns:
+            _, seq, snap = heapq.heappop(self._pending)
+            if seq <= self.last_delivered_seq:
+                self._counts["out_of_order"] += 1
+                self._free.append(snap)
+                continue
+            if best is not None:
+                self._counts["superseded"] += 1
+                self._free.append(best)
+            best = snap
+            self.last_delivered_seq = seq
+        if best is not None:
+            self._counts["delivered"] += 1
+            self._last = best
+        return best
