@@ -10,9 +10,10 @@ staleness compensation.
 
 The default grid runs the constant age from 0 to 2 s, log-spaced, and extends it (up to the
 run length) until every controller's RMS position error has at least doubled against its
-zero-staleness run, or says it never did. Points run in parallel on the available cores,
-each finished point is appended to ``points.jsonl`` at once, so an interrupted sweep resumes
-without redoing them. Outputs: ``results.csv``, ``results.json``, ``plots/``.
+zero-staleness run, or says it never did. Points run in parallel on the available cores (the
+local process pool) or on a Dask cluster (``experiments.executors``: ``--scheduler``), each
+finished point is appended to ``points.jsonl`` at once, so an interrupted sweep resumes
+without redoing them, on either engine. Outputs: ``results.csv``, ``results.json``, ``plots/``.
 
 Staleness tolerance: the largest staleness at which a controller's RMS position error
 (``sqrt(rms_x^2 + rms_y^2 + rms_z^2)``) stays within 10% of its zero-staleness run, at every
@@ -28,11 +29,12 @@ import math
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
 from spm_model import ParameterError
+
+from .executors import EngineSpec, RunFailed, open_executor
 
 CONTROLLERS = ("conventional", "enhanced", "pid", "frozen")
 DEFAULT_AGES_MS = (0, 1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000)
@@ -41,6 +43,11 @@ QUICK_AGES_MS = (0, 5, 50, 500)
 TOLERANCE_FRACTION = 0.10
 ROW_KEYS = ("controller", "trajectory", "staleness_ms", "period_ms", "rms_x_mm", "rms_y_mm", "rms_z_mm",
             "max_abs_s")
+# fields of a row that measure this machine's wall clock, not the simulation: they differ between two runs of
+# the same point (everything else in a row is a deterministic function of the point)
+WALL_CLOCK_FIELDS = ("wall_s", "update_us_p50")
+# test hook: seconds each run sleeps first, so a test can kill a Dask worker while it holds runs
+TEST_SLEEP_ENV = "SPM_TEST_RUN_SLEEP_S"
 
 
 @dataclass(frozen=True)
@@ -192,6 +199,9 @@ def run_point(p: Point) -> dict:
     """One grid point (runs in a worker process)."""
     from .simulate import RunOptions, SimulationSetup, simulate
 
+    sleep_s = float(os.environ.get(TEST_SLEEP_ENV) or 0)
+    if sleep_s > 0:
+        time.sleep(sleep_s)
     ctl, model = _controller_and_model(p.controller, p.staleness)
     opts = RunOptions(controller=ctl, trajectory=p.trajectory, disturbance=p.disturbance, staleness=model,
                       duration_s=p.duration_s, seed=p.seed, payload_error=p.payload_error, compensation=p.compensation)
@@ -231,34 +241,54 @@ def _progress(done: int, total: int, t0: float, out=sys.stderr) -> None:
     out.flush()
 
 
-def _run_points(points: list[Point], store: Path, workers: int, progress: bool, done_rows: dict) -> dict:
+def run_points(points: list, store: Path, ex, progress, done_rows: dict, fn=None, log=None) -> dict:
+    """Run the points not in ``done_rows`` on the executor ``ex``, appending each finished row to ``store``.
+
+    ``progress``: True (a bar on stderr), False, or a callable ``(done, total, t0)``, called after every
+    finished row (a KeyboardInterrupt it raises is a Ctrl-C). On Ctrl-C the outstanding runs are
+    cancelled and the finished rows stay written; a failing run cancels the rest and raises
+    ``RunFailed``. ``log``: where lines about lost workers go (default stderr).
+    """
+    fn = run_point if fn is None else fn
+    show = _progress if progress is True else (progress or None)
+    say = log or (lambda m: sys.stderr.write(("\n" if progress is True else "") + m + "\n"))
     todo = [p for p in points if p.key not in done_rows]
     total = len(points)
     t0 = time.monotonic()
     n = total - len(todo)
-    if progress:
-        _progress(n, total, t0)
+    if show:
+        show(n, total, t0)
     if not todo:
         return done_rows
-    import multiprocessing as mp
-
-    ctx = mp.get_context("fork")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as ex, store.open("a") as f:
-        futs = {ex.submit(run_point, p): p for p in todo}
+    futs = {}
+    reported = 0
+    with store.open("a") as f:
         try:
-            for fut in as_completed(futs):
-                row = fut.result()
+            for p in todo:
+                futs[ex.submit(fn, p)] = p
+            for fut in ex.as_completed(futs):
+                p = futs.pop(fut)
+                try:
+                    row = ex.result(fut)
+                except (KeyboardInterrupt, SystemExit):
+                    raise
+                except Exception as e:  # noqa: BLE001 -- reported with its point, never swallowed
+                    raise RunFailed(p, ex.describe()["kind"], e) from e
                 done_rows[row["key"]] = row
                 f.write(json.dumps(row) + "\n")
                 f.flush()
                 n += 1
-                if progress:
-                    _progress(n, total, t0)
-        except KeyboardInterrupt:
-            for fu in futs:
-                fu.cancel()
+                lost = ex.lost()
+                for ev in lost[reported:]:
+                    say(f"a Dask worker was lost ({ev['worker']}) holding {len(ev['keys'])} runs; the scheduler "
+                        f"runs them again on the other workers")
+                reported = len(lost)
+                if show:
+                    show(n, total, t0)
+        except BaseException:
+            ex.cancel(list(futs))
             raise
-    if progress:
+    if progress is True:
         sys.stderr.write("\n")
     return done_rows
 
@@ -355,30 +385,38 @@ def analyse(rows: list[dict], cfg: SweepConfig) -> dict:
                               "compensation": "none"}}
 
 
-def sweep(cfg: SweepConfig, out_dir: Path, workers: int | None = None, progress: bool = True) -> dict:
-    out_dir.mkdir(parents=True, exist_ok=True)
-    store = out_dir / "points.jsonl"
-    (out_dir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1) + "\n")
-    workers = workers or max(1, os.cpu_count() or 1)
-    done = load_points(store)
+def sweep(cfg: SweepConfig, out_dir: Path, workers: int | None = None, progress=True,
+          engine: EngineSpec | None = None, log=None) -> dict:
+    """Run the grid of ``cfg`` into ``out_dir`` (resuming from its ``points.jsonl``).
+
+    ``engine``: where the runs go (``experiments.executors``; default the local process pool of
+    ``workers`` processes). ``progress``: as ``run_points``.
+    """
+    engine = engine if engine is not None else EngineSpec("pool", workers=workers)
     t0 = time.monotonic()
-    pts = grid(cfg)
-    done = _run_points(pts, store, workers, progress, done)
-    ages = list(cfg.ages_ms)
-    if cfg.extend:
-        # extend the constant-age axis until every curve has doubled (or the run length is reached)
-        for ext in EXTENSION_MS:
-            res = analyse([done[p.key] for p in pts if p.key in done], cfg)
-            if not res["never_doubled_within_grid"] or ext > cfg.duration_s * 1000:
-                break
-            ages.append(ext)
-            extra = [p for p in grid(cfg, ages=(ext,)) if p.key not in {q.key for q in pts}]
-            pts += extra
-            done = _run_points(pts, store, workers, progress, done)
+    with open_executor(engine) as ex:  # first: a scheduler that does not answer is an error before any file
+        out_dir.mkdir(parents=True, exist_ok=True)
+        store = out_dir / "points.jsonl"
+        (out_dir / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=1) + "\n")
+        done = load_points(store)
+        pts = grid(cfg)
+        done = run_points(pts, store, ex, progress, done, log=log)
+        ages = list(cfg.ages_ms)
+        if cfg.extend:
+            # extend the constant-age axis until every curve has doubled (or the run length is reached)
+            for ext in EXTENSION_MS:
+                res = analyse([done[p.key] for p in pts if p.key in done], cfg)
+                if not res["never_doubled_within_grid"] or ext > cfg.duration_s * 1000:
+                    break
+                ages.append(ext)
+                extra = [p for p in grid(cfg, ages=(ext,)) if p.key not in {q.key for q in pts}]
+                pts += extra
+                done = run_points(pts, store, ex, progress, done, log=log)
+        described = ex.describe()
     rows = [done[p.key] for p in pts if p.key in done]
     res = analyse(rows, cfg)
     res.update({"config": dataclasses.asdict(cfg), "rows": rows, "points": len(rows),
-                "wall_s": time.monotonic() - t0, "ages_ms": ages})
+                "wall_s": time.monotonic() - t0, "ages_ms": ages, "engine": described})
     write_outputs(out_dir, res)
     return res
 
@@ -495,7 +533,8 @@ def real_sweep(out_dir: Path, delays_ms=(0, 2, 5, 10, 20, 50, 100), controllers=
                           uniform_ages_ms=(), periods_ms=(), disturbances=("forces",), payload_errors=(0.0,),
                           duration_s=duration_s, extend=False)
     sim_pts = grid(sim_cfg)
-    done = _run_points(sim_pts, store, max(1, os.cpu_count() or 1), progress, done)
+    with open_executor(EngineSpec("pool")) as ex:
+        done = run_points(sim_pts, store, ex, progress, done)
     rows = [done[p.key] for p in pts] + [done[p.key] for p in sim_pts]
     res = analyse([r for r in rows if r["source"] == "simulate"], sim_cfg)
     res.update({"config": {"real": True, "delays_ms": list(delays_ms), "controllers": list(controllers),

@@ -41,3 +41,12 @@ def poses(draw, span=POSE_SPAN):
 def twists(draw, lin=0.4, ang=1.5):
     """Twists [v, omega] up to 0.4 m/s and 1.5 rad/s per component."""
     return np.array([draw(st.floats(-lin, lin)) for _ in range(3)] + [draw(st.floats(-ang, ang)) for _ in range(3)])
+
+
+@pytest.fixture(scope="session")
+def quick_reference(tmp_path_factory):
+    """The quick sweep on the local process pool (in this process, before any Dask): ``(out_dir, result)``."""
+    from experiments.sweep import quick_config, sweep
+
+    out = tmp_path_factory.mktemp("quick-reference") / "pool"
+    return out, sweep(quick_config(), out, workers=2, progress=False)

@@ -143,6 +143,9 @@ DELAY = ["bogus", "const:-1", "uniform:5:1", "normal:x:1"]
 AUTH = ["{FIX}/missing.json", "{FIX}/not_json.json", "{FIX}/list.json", "{FIX}/auth_unknown.json"]
 AUTH_SHORT = ["{FIX}/missing.json", "{FIX}/not_json.json", "{FIX}/auth_nodict.json"]  # nodict: refused when listening
 STALENESS = ["bogus", "uniform:5:1", "trace:{FIX}/empty_dir", "trace:{FIX}/trace_bad"]
+# not tcp://HOST:PORT (no port, no host, port out of range, another protocol) nor local:N with 1 <= N <= 256
+SCHEDULER = ["bogus", "tcp://127.0.0.1", "tcp://:8786", "tcp://127.0.0.1:99999", "tls://127.0.0.1:8786", "local:0",
+             "local:abc", "local:1.5", "local:257", ""]
 BAD_LAUNCH_JSON = json.dumps({"endpoints": {"servo": ["tcp/127.0.0.1:9"]}})  # no namespace, no options
 
 BAD_VALUES: dict[tuple[str, str], list] = {
@@ -199,6 +202,7 @@ BAD_VALUES: dict[tuple[str, str], list] = {
     ("sweep", "--compensation"): [V("none,bogus", expect="bogus")],
     ("sweep", "--trace"): ["{FIX}/empty_dir", ""],
     ("sweep", "--delays"): ["abc", "0,nan", V("0,-5", expect="-5", extra=("--real",))],
+    ("sweep", "--scheduler"): SCHEDULER,
     ("report", "DIR"): ["{FIX}/missing_dir", "{FIX}/empty_dir", "{FIX}/a_file.txt"],
     ("report", "--out"): ["x.txt", "{FIX}/dir.html", "{FIX}/a_file.txt/r.html"],
 }
@@ -217,6 +221,8 @@ EXTRA: dict[tuple[str, str], list] = {
     ("sweep", "--duration"): ["20", V("20", extra=("--real",))],
     ("sweep", "--controllers"): [V("frozen", extra=("--real",))],  # the real system has no frozen controller
     ("sweep", "--trajectories"): [V("{FIX}/missing.csv", extra=("--real",))],
+    ("sweep", "--scheduler"): [V("local:1", extra=("--real",))],  # --real runs on this machine, one run at a time
+    ("sweep", "--workers"): [V("2", extra=("--scheduler", "local:1"))],  # the pool's size; Dask has its workers
 }
 
 # servo_config.json files: (label, content (dict or text), substrings the error line must contain)

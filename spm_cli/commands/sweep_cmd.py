@@ -12,6 +12,46 @@ from ..args import add_json
 from ..run_args import _number
 
 
+def add_scheduler(p) -> None:
+    """``--scheduler``: the engine of a sweep or study (the local process pool unless given)."""
+    p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT|local:N",
+                   help="run the simulations on the Dask scheduler at tcp://HOST:PORT, or on an in-process Dask "
+                        "cluster of N workers on 127.0.0.1 (local:N); default: $SPM_SCHEDULER if set, else the "
+                        "local process pool. Needs the 'cluster' extra (distributed)")
+
+
+def engine_line(engine: dict | None) -> str:
+    """One line saying what ran the runs, and which of them were run again after a worker was lost."""
+    if not engine:
+        return ""
+    if engine.get("kind") == "process-pool":
+        return f"engine: local process pool, {engine.get('workers')} workers"
+    text = f"engine: Dask at {engine.get('scheduler')} ({engine.get('workers')} workers at the start)"
+    lost = engine.get("workers_lost") or 0
+    if lost:
+        n = engine.get("retried_runs")
+        text += (f"; {lost} worker{'s' if lost != 1 else ''} lost, the {n} run{'s' if n != 1 else ''} "
+                 f"{'they' if lost != 1 else 'it'} held run again by the scheduler")
+    return text
+
+
+def interrupted(command: str, out) -> int:
+    import sys
+
+    sys.stderr.write(f"\nspm {command}: interrupted; finished points are kept in {out}/points.jsonl - run "
+                     f"the same command with --out {out} to resume (on any engine)\n")
+    return 130
+
+
+def run_failed(command: str, out, e) -> int:
+    import sys
+    import traceback
+
+    sys.stderr.write("".join(traceback.format_exception(e.cause)))
+    sys.stderr.write(f"spm {command}: error: {e}; the finished points are kept in {out}/points.jsonl\n")
+    return 1
+
+
 def _floats(option, text):
     try:
         vals = tuple(float(x) for x in text.split(",") if x.strip())
@@ -52,7 +92,8 @@ class Sweep:
         p.add_argument("--out", default=None, metavar="DIR", help="sweep directory (default runs/sweep-TIME); "
                                                                   "rerun with the same DIR to resume")
         p.add_argument("--workers", type=_number("--workers", 1, 64, "", integer=True), default=None,
-                       help="parallel simulations (default: every core)")
+                       help="parallel simulations of the local process pool (default: every core)")
+        add_scheduler(p)
         p.add_argument("--controllers", default=None, help="comma list of conventional,enhanced,pid,frozen")
         p.add_argument("--trajectories", default=None, help="comma list of paper,aggressive,FILE.csv")
         p.add_argument("--ages", default=None, help="constant snapshot ages in ms (comma list, must include 0)")
@@ -72,6 +113,7 @@ class Sweep:
     def run(self, args):
         import dataclasses
 
+        from experiments.executors import RunFailed, engine_from_options
         from experiments.sweep import SweepConfig, quick_config, real_sweep, sweep
 
         from ..main import emit_json
@@ -100,6 +142,10 @@ class Sweep:
         if args.duration is not None:
             changes["duration_s"] = float(args.duration)
         cfg = dataclasses.replace(cfg, **changes)
+        if args.real and args.scheduler is not None:
+            raise ParameterError("--scheduler", args.scheduler, "runs simulated sweeps; --real runs the two processes "
+                                                                "on this machine, one run at a time")
+        engine = None if args.real else engine_from_options(args.scheduler, args.workers)
         if args.real:
             from experiments.launch import LaunchOptions
 
@@ -124,13 +170,11 @@ class Sweep:
                              duration_s=duration, progress=not args.no_progress)
         else:
             try:
-                res = sweep(cfg, out, workers=args.workers, progress=not args.no_progress)
+                res = sweep(cfg, out, progress=not args.no_progress, engine=engine)
             except KeyboardInterrupt:
-                import sys
-
-                sys.stderr.write(f"\nspm sweep: interrupted; finished points are kept in {out}/points.jsonl - run "
-                                 f"the same command with --out {out} to resume\n")
-                return 130
+                return interrupted("sweep", out)
+            except RunFailed as e:
+                return run_failed("sweep", out, e)
         keys = ("controller", "trajectory", "staleness_ms", "period_ms", "rms_x_mm", "rms_y_mm", "rms_z_mm",
                 "max_abs_s", "model", "disturbance", "payload_error", "compensation", "rms_pos_mm", "source")
         if args.json:
@@ -138,9 +182,11 @@ class Sweep:
                        "tolerance_ms": res["tolerance_ms"], "doubled_at_ms": res.get("doubled_at_ms"),
                        "never_doubled_within_grid": res.get("never_doubled_within_grid"),
                        "headline_case": res.get("headline_case"), "points": res["points"], "wall_s": res["wall_s"],
-                       "out_dir": str(out)})
+                       "engine": res.get("engine"), "out_dir": str(out)})
         else:
             print(f"{res['points']} runs in {res['wall_s']:.0f} s -> {out}/results.csv, results.json, plots/")
+            if res.get("engine"):
+                print(f"  {engine_line(res['engine'])}")
             for c, tol in res["tolerance_ms"].items():
                 d = (res.get("doubled_at_ms") or {}).get(c)
                 print(f"  {c:13s} staleness tolerance (RMS position within 10%): "
