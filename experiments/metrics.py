@@ -100,6 +100,7 @@ def summarize(cols, controller: str, s0_mps: float, period_s: float, applied_xy=
     s = _block(cols, "s")
     u = _block(cols, "u_cmd")
     limited = (cols["write_status"].astype(np.int64) & int(Status.LIMITED)) != 0
+    steady = cols["t_s"] >= STEADY_FROM_S
     res = {
         "controller": controller,
         "duration_s": float(cols["t_s"][-1]) if cols["t_s"].size else 0.0,
@@ -110,6 +111,8 @@ def summarize(cols, controller: str, s0_mps: float, period_s: float, applied_xy=
         "frac_outside_boundary": float(np.mean(np.any(np.abs(s) > s0_mps, axis=1))),
         "peak_force_n": float(np.abs(u).max()),
         "saturated_frac": float(np.mean(limited)),
+        # after the start transient (the command starts already moving): the paper's "no saturation"
+        "saturated_frac_steady": float(np.mean(limited[steady])) if np.any(steady) else 0.0,
         "chattering_index_n": chattering_index(u, period_s),
         "chattering_index_steady_n": chattering_index(u[cols["t_s"] >= STEADY_FROM_S], period_s),
         "disturbance_estimate": (disturbance_estimate(cols, applied_xy)

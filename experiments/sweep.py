@@ -62,10 +62,14 @@ class Point:
     compensation: str = "none"
     duration_s: float = 10.0
     seed: int = 0
+    disturbance_scale: float = 1.0  # the disturbance's amplitudes x this (spm study)
 
     @property
     def key(self) -> str:
-        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+        d = dataclasses.asdict(self)
+        if d["disturbance_scale"] == 1.0:  # the keys of points.jsonl written before the scale existed
+            del d["disturbance_scale"]
+        return json.dumps(d, sort_keys=True)
 
 
 @dataclass(frozen=True)
@@ -206,11 +210,14 @@ def run_point(p: Point) -> dict:
     opts = RunOptions(controller=ctl, trajectory=p.trajectory, disturbance=p.disturbance, staleness=model,
                       duration_s=p.duration_s, seed=p.seed, payload_error=p.payload_error, compensation=p.compensation)
     setup = SimulationSetup(opts)
+    if p.disturbance_scale != 1.0:  # only then: the default runs stay bit-for-bit those of spm simulate
+        setup.disturbance = setup.disturbance.scaled(p.disturbance_scale)
     t0 = time.perf_counter()
     s, cols = simulate(opts, setup, warm=not _WARM["done"])
     _WARM["done"] = True
     age, period = _model_axes(p.staleness)
     e = s["rms_error"]
+    est = s.get("disturbance_estimate") or {}
     row = {
         "controller": p.controller, "trajectory": p.trajectory,
         # frozen: no age axis (computed once at home); trace: the replayed run's measured p50
@@ -222,12 +229,17 @@ def run_point(p: Point) -> dict:
         "rms_alpha_deg": e["alpha_deg"], "rms_beta_deg": e["beta_deg"], "rms_gamma_deg": e["gamma_deg"],
         "max_x_mm": s["max_error"]["x_mm"], "max_y_mm": s["max_error"]["y_mm"], "max_z_mm": s["max_error"]["z_mm"],
         "frac_outside_boundary": s["frac_outside_boundary"], "saturated_frac": s["saturated_frac"],
+        "saturated_frac_steady": s.get("saturated_frac_steady"), "peak_force_n": s.get("peak_force_n"),
+        "estimate_x_corr": est.get("x_corr"), "estimate_y_corr": est.get("y_corr"),
+        "supervisor_stop_s": s.get("supervisor_stop_s"), "stopped_reason": s.get("stopped_reason"),
         "staleness_p50_ms": s["staleness_ms"]["p50"], "staleness_max_ms": s["staleness_ms"]["max"],
         "model": p.staleness, "disturbance": p.disturbance, "payload_error": p.payload_error,
         "compensation": p.compensation, "duration_s": p.duration_s, "seed": p.seed,
         "update_us_p50": s.get("update_us_p50"), "over_travel_events": s["over_travel_events"],
         "wall_s": time.perf_counter() - t0, "source": "simulate", "key": p.key,
     }
+    if p.disturbance_scale != 1.0:
+        row["disturbance_scale"] = p.disturbance_scale
     return row
 
 

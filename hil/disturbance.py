@@ -78,6 +78,20 @@ class Disturbance:
         v = self.evaluate(t)
         return v[:, 0:2] - upper_body_mass_kg * v[:, 6:8]
 
+    def scaled(self, factor: float) -> "Disturbance":
+        """The same disturbance with every amplitude (sinusoids and table values) times ``factor``.
+
+        ``factor == 1`` returns ``self``, so an unscaled run is bit-for-bit the one without a scale.
+        """
+        factor = float(factor)
+        if not (math.isfinite(factor) and factor >= 0):
+            raise ParameterError("disturbance_scale", factor, "must be a finite number >= 0")
+        if factor == 1.0:
+            return self
+        sines = self.sines.copy()
+        sines[:, 1] *= factor
+        return Disturbance(f"{self.name}x{factor:g}", sines, self.table_t.copy(), self.table_v * factor)
+
     def describe(self) -> dict:
         return {"name": self.name, "sinusoids": self.sines.tolist(), "table_points": int(self.table_t.size)}
 
