@@ -620,3 +620,162 @@ def sweep_figure(rows: list[dict], out_path: Path, x_key: str = "staleness_ms",
                    ncol=ncol, fontsize=9, frameon=False)
     fig.tight_layout(rect=(0, 0, 1, top))
     return _save(fig, out_path)
+
+
+# ---------------------------------------------------------------------------------------------
+# Monte Carlo studies (spm study): intervals drawn as shaded bands around the median
+
+
+_CELL_AXES = ("trajectory", "payload_error", "disturbance_scale", "timing")
+_CELL_AXIS_LABEL = {"trajectory": "trajectory", "payload_error": "payload error (fraction)",
+                    "disturbance_scale": "disturbance amplitude scale", "timing": "timing model"}
+
+
+def _study_x(cells: list[dict]):
+    """``(x of each cell, tick labels or None, axis label)``: a numeric axis when only one numeric setting varies."""
+    varying = [a for a in _CELL_AXES if len({json_key(c.get(a)) for c in cells}) > 1]
+    if len(varying) == 1 and all(_num(c.get(varying[0])) is not None for c in cells):
+        a = varying[0]
+        return [float(c[a]) for c in cells], None, _CELL_AXIS_LABEL[a]
+    labels = list(dict.fromkeys(_cell_label(c, varying) for c in cells))
+    return [labels.index(_cell_label(c, varying)) for c in cells], labels, "cell"
+
+
+def json_key(v) -> str:
+    import json
+
+    return json.dumps(v, sort_keys=True)
+
+
+_CELL_SHORT = {"trajectory": "", "payload_error": "payload ", "disturbance_scale": "dist. x", "timing": ""}
+
+
+def _cell_label(c: dict, axes) -> str:
+    def show(v):
+        if isinstance(v, dict) and "uniform" in v:
+            return f"U({v['uniform'][0]:g},{v['uniform'][1]:g})"
+        if isinstance(v, str) and len(v) > 14:
+            return "..." + v[-11:]  # a CSV path: its end
+        return f"{v:g}" if isinstance(v, (int, float)) else str(v)
+
+    return "\n".join(f"{_CELL_SHORT[a]}{show(c.get(a))}" for a in axes) or "the cell"
+
+
+def _band(ax, x, ticks, lo, med, hi, color, label, marker, slot=(0, 1)):
+    """One controller's median and band: a continuous band on a numeric axis, a box per cell on a categorical one
+    (``slot``: this controller's place ``(i, n)`` side by side within a cell's width)."""
+    lo, med, hi = (np.array([np.nan if v is None else v for v in a], dtype=float) for a in (lo, med, hi))
+    x = np.asarray(x, dtype=float)
+    o = np.argsort(x, kind="stable")
+    x, lo, med, hi = x[o], lo[o], med[o], hi[o]
+    if ticks is None and x.size > 1:
+        ax.fill_between(x, lo, hi, color=color, alpha=0.22, linewidth=0)
+        ax.plot(x, med, color=color, marker=marker, markersize=4, linewidth=1.3, label=label)
+    else:
+        w = 0.7 / slot[1]
+        for i in range(x.size):  # unrelated cells are not joined
+            a = x[i] - 0.35 + slot[0] * w
+            ax.fill_between([a, a + w], [lo[i]] * 2, [hi[i]] * 2, color=color, alpha=0.25, linewidth=0,
+                            label=label if i == 0 else None)
+            ax.plot([a, a + w], [med[i]] * 2, color=color, linewidth=1.8)
+
+
+def _study_panels(cells, panels, title, out_path, ylim01=False):
+    """``panels``: ``[(title, ylabel, fn(cell) -> (lo, median, hi) or None)]``, one subplot each, a band per controller."""
+    controllers = list(dict.fromkeys(c["controller"] for c in cells))
+    n = len(panels)
+    ncols = min(n, 3) if n != 4 else 2
+    nrows = -(-n // ncols)
+    height = 3.3 * nrows + 1.0
+    fig, axes = plt.subplots(nrows, ncols, figsize=(4.8 * ncols, height), squeeze=False)
+    # fixed margins, no layout engine: it would draw every figure twice
+    fig.subplots_adjust(left=0.95 / (4.8 * ncols), right=1 - 0.15 / (4.8 * ncols), bottom=0.75 / height,
+                        top=1 - 0.75 / height, wspace=0.38, hspace=0.55)
+    # every controller has the same cells: one x axis for all
+    x, ticks, axis_label = _study_x([c for c in cells if c["controller"] == controllers[0]])
+    for k, (ptitle, ylabel, fn) in enumerate(panels):
+        ax = axes.flat[k]
+        for i, ctl in enumerate(controllers):
+            cc = [c for c in cells if c["controller"] == ctl]
+            vals = [fn(c) or (None, None, None) for c in cc]
+            if all(v[1] is None for v in vals):
+                continue
+            st = _style(ctl, controllers)
+            _band(ax, x[:len(cc)], ticks, [v[0] for v in vals], [v[1] for v in vals], [v[2] for v in vals],
+                  st["color"], st["label"], _MARKERS[i % len(_MARKERS)], slot=(i, len(controllers)))
+        if ticks is not None:
+            ax.set_xlim(-0.5, len(ticks) - 0.5)
+            ax.set_xticks(range(len(ticks)))
+            ax.set_xticklabels(ticks, fontsize=7)
+        if not ax.has_data():
+            ax.text(0.5, 0.5, "not applicable to these runs", transform=ax.transAxes, ha="center", va="center",
+                    color="0.4")
+        if ylim01:
+            ax.set_ylim(-0.03, 1.03)
+        ax.set_title(ptitle, fontsize=10)
+        ax.set_ylabel(ylabel)
+        ax.set_xlabel(axis_label if ticks is None else "")
+        ax.grid(True, alpha=0.3)
+    for ax in list(axes.flat)[n:]:
+        ax.set_visible(False)
+    legend = {}
+    for ax in list(axes.flat)[:n]:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            legend.setdefault(lab, h)
+    handles, labels = list(legend.values()), list(legend)
+    if handles:
+        fig.legend(handles, labels, loc="upper right", bbox_to_anchor=(1.0, 1.0 - 0.05 / height), fontsize=9,
+                   frameon=False, ncol=min(len(labels), 3))
+    fig.suptitle(title, x=0.01, y=1 - 0.08 / height, ha="left", va="top", fontsize=11)
+    return _save(fig, out_path)
+
+
+def study_figures(res: dict, out_dir: Path) -> list[Path]:
+    """The figures of a study (``experiments.study``): medians with their 95% intervals as bands.
+
+    ``study_figures.png``: each figure's median and 2.5-97.5 percentile band per controller
+    against the cell; ``study_claims.png``: each claim's probability with its 95% Wilson band;
+    ``study_tolerance.png``: the staleness tolerance's median and band (if the study has one).
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cells = [c for c in res.get("cells", []) if isinstance(c, dict)]
+    if not cells:
+        return []
+    defined = res.get("figures_defined", {})
+    n_draws = max((c.get("draws") or 0) for c in cells)
+    out = []
+
+    def fig_of(key):
+        def fn(c):
+            f = (c.get("figures") or {}).get(key)
+            return None if not f else (f.get("lo"), f.get("median"), f.get("hi"))
+        return fn
+
+    panels = []
+    for key, d in defined.items():
+        unit = d.get("unit") or ""
+        panels.append((d.get("label", key), f"{key}" + (f" ({unit})" if unit else ""), fig_of(key)))
+    out.append(_study_panels(cells, panels, f"study: median and 95% interval over {n_draws} draws per cell",
+                             out_dir / "study_figures.png"))
+    names = list(dict.fromkeys(n for c in cells for n in (c.get("claims") or {})))
+    if names:
+        def claim_of(name):
+            def fn(c):
+                d = (c.get("claims_detail") or {}).get(name)
+                p = (c.get("claims") or {}).get(name)
+                return None if d is None or p is None else (d.get("lo"), p, d.get("hi"))
+            return fn
+
+        out.append(_study_panels(cells, [(n.replace("_", " "), "probability", claim_of(n)) for n in names],
+                                 "study: probability that each paper claim holds (band: 95% Wilson interval)",
+                                 out_dir / "study_claims.png", ylim01=True))
+    if any(c.get("tolerance_ms") for c in cells):
+        def tol(c):
+            t = c.get("tolerance_ms") or {}
+            return None if t.get("median") is None else (t.get("lo"), t.get("median"), t.get("hi"))
+
+        out.append(_study_panels(cells, [("staleness tolerance", "tolerance (ms)", tol)],
+                                 "study: staleness tolerance (RMS position within 10% of age 0), median and 95% "
+                                 "interval", out_dir / "study_tolerance.png"))
+    return out

@@ -64,6 +64,12 @@ FIXTURE_FILES = {
     "empty_dir/": None,
     "dir.html/": None,
     "trace_bad/record.json": "{oops",
+    "not_toml.toml": "draws = = 1\n",
+    "study_unknown.toml": "bogus = 1\n",
+    "study_draws.toml": "draws = 0\n",
+    "study_payload.toml": "payload_errors = [{uniform = [0.3, 0.1]}]\n",
+    "study_bad.yaml": "draws: [1\n",
+    "study_list.yaml": "- 1\n- 2\n",
 }
 
 
@@ -98,6 +104,7 @@ BASE = {
     "launch": ["--out", "out"],
     "soak": ["--out", "out"],
     "sweep": ["--out", "out", "--quick", "--no-progress"],
+    "study": ["--out", "out", "--quick", "--no-progress"],
     "servo": ["--run-dir", "run"],
     "monitor": ["--connect", "tcp/127.0.0.1:9", "--namespace", "spm", "--duration", "1"],
     "dynamics-server": ["--run-dir", "dyn"],
@@ -203,6 +210,20 @@ BAD_VALUES: dict[tuple[str, str], list] = {
     ("sweep", "--trace"): ["{FIX}/empty_dir", ""],
     ("sweep", "--delays"): ["abc", "0,nan", V("0,-5", expect="-5", extra=("--real",))],
     ("sweep", "--scheduler"): SCHEDULER,
+    ("study", "FILE"): ["{FIX}/missing.toml", "{FIX}/not_toml.toml", "{FIX}/study_unknown.toml",
+                        V("{FIX}/study_draws.toml", names=("--draws",)),
+                        V("{FIX}/study_payload.toml", names=("--payload-errors",)),
+                        "{FIX}/study_bad.yaml", "{FIX}/study_list.yaml", "{FIX}/a_file.txt", "{FIX}/binary.csv"],
+    ("study", "--out"): OUT_DIR,
+    ("study", "--controllers"): [V("enhanced,lqr", expect="lqr"), "enhanced,enhanced", ""],
+    ("study", "--trajectories"): [V("paper,{FIX}/missing.csv", expect="{FIX}/missing.csv"), "{FIX}/stroke.csv",
+                                  "aggressive:2"],
+    ("study", "--payload-errors"): [V("0,2", expect="2"), "abc", "uniform:0.2:0.1", "uniform:0:x", ""],
+    ("study", "--disturbance-scales"): ["-1", "uniform:0:11", "nan"],
+    ("study", "--timing"): ["bogus", "uniform:5:1"],
+    ("study", "--disturbance"): DIST_SHORT,
+    ("study", "--tolerance-ages"): ["5,10", V("0,-1", expect="-1"), "abc"],
+    ("study", "--scheduler"): SCHEDULER[:3] + SCHEDULER[5:7],
     ("report", "DIR"): ["{FIX}/missing_dir", "{FIX}/empty_dir", "{FIX}/a_file.txt"],
     ("report", "--out"): ["x.txt", "{FIX}/dir.html", "{FIX}/a_file.txt/r.html"],
 }
@@ -223,6 +244,8 @@ EXTRA: dict[tuple[str, str], list] = {
     ("sweep", "--trajectories"): [V("{FIX}/missing.csv", extra=("--real",))],
     ("sweep", "--scheduler"): [V("local:1", extra=("--real",))],  # --real runs on this machine, one run at a time
     ("sweep", "--workers"): [V("2", extra=("--scheduler", "local:1"))],  # the pool's size; Dask has its workers
+    ("study", "--duration"): ["20"],  # the paper's trajectory is defined for 10 s
+    ("study", "--workers"): [V("2", extra=("--scheduler", "local:1"))],
 }
 
 # servo_config.json files: (label, content (dict or text), substrings the error line must contain)

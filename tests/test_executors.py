@@ -77,7 +77,7 @@ def test_missing_cluster_extra_is_one_line_naming_scheduler(tmp_path):
     shim.mkdir(parents=True)
     (shim / "__init__.py").write_text("raise ImportError(\"No module named 'distributed' (test shim)\")\n")
     env = {"PYTHONPATH": os.pathsep.join([str(shim.parent), *filter(None, [os.environ.get("PYTHONPATH")])])}
-    for cmd in ("sweep",):
+    for cmd in ("sweep", "study"):
         p = spm(cmd, "--quick", "--out", tmp_path / "out", "--scheduler", "local:2", env=env)
         _refused(p, tmp_path, "--scheduler", "local:2", "cluster")
 
