@@ -14,7 +14,9 @@ Directories it understands (``detect_kind``):
 * ``"launch"``: written by ``spm launch --out DIR`` (``summary.json``, ``launch.json``,
   ``servo.json``, ``dynamics_server.json``, ``record.bin``/``record.npy``, ``plots/``);
 * ``"sweep"``: written by ``spm sweep --out DIR`` (``results.json`` with ``config``,
-  ``rows`` and ``tolerance_ms``; ``plots/*.png``).
+  ``rows`` and ``tolerance_ms``; ``plots/*.png``);
+* ``"study"``: written by ``spm study --out DIR`` (``study.json`` with ``cells``, ``draws.csv``,
+  ``plots/study_*.png``: medians with their 95% intervals drawn as bands).
 
 For a run the paper's Figures 4-7 and the loop-timing / staleness / stage-time figures are
 taken from ``DIR/plots/`` when they are there and drawn into it (``experiments.plots``) from
@@ -91,10 +93,12 @@ def _read_json_opt(path: Path):
 
 
 def detect_kind(directory) -> str:
-    """``"simulate"``, ``"launch"`` or ``"sweep"``; anything else raises ParameterError naming ``DIR``."""
+    """``"simulate"``, ``"launch"``, ``"sweep"`` or ``"study"``; anything else raises ParameterError naming ``DIR``."""
     d = Path(directory)
     if not d.is_dir():
-        raise _bad_dir(d, "must be an existing run or sweep directory")
+        raise _bad_dir(d, "must be an existing run, sweep or study directory")
+    if (d / "study.json").is_file():
+        return "study"
     if (d / "results.json").is_file():
         return "sweep"
     if (d / "summary.json").is_file():
@@ -103,7 +107,8 @@ def detect_kind(directory) -> str:
         if (d / "options.json").is_file() or (d / "record.json").is_file():
             return "simulate"
     raise _bad_dir(d, "is neither a run directory (summary.json with options.json or launch.json, from spm "
-                      "simulate/launch --out) nor a sweep directory (results.json, from spm sweep --out)")
+                      "simulate/launch --out) nor a sweep directory (results.json, from spm sweep --out) nor a "
+                      "study directory (study.json, from spm study --out)")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -731,6 +736,108 @@ def _sweep_report(d: Path, replot: bool):
     return title, blocks, pngs
 
 
+_STUDY_FIGURES = ("study_figures.png", "study_claims.png", "study_tolerance.png")
+_STUDY_CAPTIONS = {
+    "study_figures.png": "Each figure's median (line) and 95% interval (band: 2.5-97.5 percentiles of the draws) per "
+                         "controller and cell.",
+    "study_claims.png": "The probability that each paper claim holds (line) and its 95% Wilson interval (band), per "
+                        "controller and cell.",
+    "study_tolerance.png": "The staleness tolerance of the draws (the largest constant snapshot age at which the RMS "
+                           "position error stays within 10% of age 0): median and 95% interval (band).",
+}
+
+
+def _interval_text(v, spec: str = ".3g") -> str:
+    if not isinstance(v, dict) or _num(v.get("median")) is None:
+        return NA
+    return f"{fmt(v.get('median'), spec)} [{fmt(v.get('lo'), spec)}, {fmt(v.get('hi'), spec)}]"
+
+
+def _study_report(d: Path, replot: bool):
+    res = _read_json(d / "study.json", d)
+    if not isinstance(res, dict) or not isinstance(res.get("cells", []), list):
+        raise _bad_dir(d, "study.json must hold an object with a list of cells")
+    cells = [c for c in res.get("cells", []) if isinstance(c, dict)]
+    spec = res.get("study") if isinstance(res.get("study"), dict) else {}
+    notes = []
+    plot_dir = d / "plots"
+    have = [plot_dir / n for n in _STUDY_FIGURES if (plot_dir / n).is_file()]
+    if (not have or replot) and cells:
+        try:
+            from .plots import study_figures
+
+            study_figures(res, plot_dir)
+        except Exception as e:  # noqa: BLE001
+            notes.append(f"could not draw the study's figures: {type(e).__name__}: {e}")
+        have = [plot_dir / n for n in _STUDY_FIGURES if (plot_dir / n).is_file()]
+    err = d / "plots_error.txt"
+    if err.is_file():
+        notes.append("spm study could not draw its figures: " + err.read_text(errors="replace").strip())
+
+    title = f"spm study: {d.resolve()}"
+    blocks: list = []
+    eng = res.get("engine") if isinstance(res.get("engine"), dict) else {}
+    blocks.append(("p", f"Report of the study directory {d.resolve()}: study {spec.get('name', NA)!s}, "
+                        f"{len(cells)} controller-and-cell combinations, {fmt(res.get('draws_total'), 'g')} draws, "
+                        f"{fmt(res.get('points'), 'g')} simulations"
+                        + (" (--quick: a smoke test, not the study's answer)" if spec.get("quick") else "")
+                        + f". Engine: {eng.get('kind', NA)}"
+                        + (f", {eng.get('workers_lost')} workers lost and the {eng.get('retried_runs')} runs they held "
+                           f"run again" if eng.get("workers_lost") else "") + "."))
+    for n in notes:
+        blocks.append(("note", n))
+    fig_def = res.get("figures_defined") if isinstance(res.get("figures_defined"), dict) else {}
+    setting_keys = ("trajectory", "payload_error", "disturbance_scale", "timing")
+
+    blocks.append(("h", 2, "Claims"))
+    claims_def = res.get("claims_defined") if isinstance(res.get("claims_defined"), dict) else {}
+    if claims_def:
+        blocks.append(_table(["claim", "definition (per draw)"], [[k, str(v)] for k, v in claims_def.items()]))
+    names = list(dict.fromkeys(n for c in cells for n in (c.get("claims") or {})))
+    crow = []
+    for c in cells:
+        det = c.get("claims_detail") or {}
+        row = [str(c.get("controller")), *[_value_text(c.get(k)) for k in setting_keys]]
+        for n in names:
+            p = (c.get("claims") or {}).get(n)
+            dd = det.get(n) or {}
+            row.append(NA if n not in (c.get("claims") or {}) else
+                       f"{fmt(p, '.2f')} ({fmt(dd.get('holds'), 'g')}/{fmt(dd.get('of'), 'g')}; "
+                       f"{fmt(dd.get('lo'), '.2f')}-{fmt(dd.get('hi'), '.2f')})")
+        crow.append(row)
+    blocks.append(("p", "Probability that the claim holds: the fraction of the draws where it applies and holds "
+                        "(holds/of), with its 95% Wilson interval. n/a: the claim is not one of this controller's."))
+    blocks.append(_table(["controller", *setting_keys, *names], crow))
+
+    blocks.append(("h", 2, "Figures: median [95% interval]"))
+    keys = list(fig_def) or list(dict.fromkeys(k for c in cells for k in (c.get("figures") or {})))
+    frow = [[str(c.get("controller")), *[_value_text(c.get(k)) for k in setting_keys],
+             *[_interval_text((c.get("figures") or {}).get(k)) for k in keys]] for c in cells]
+    heads = [f"{k} ({fig_def[k]['unit']})" if isinstance(fig_def.get(k), dict) and fig_def[k].get("unit") else k
+             for k in keys]
+    blocks.append(_table(["controller", *setting_keys, *heads], frow))
+
+    if any(isinstance(c.get("tolerance_ms"), dict) for c in cells):
+        blocks.append(("h", 2, "Staleness tolerance"))
+        trow = []
+        for c in cells:
+            t = c.get("tolerance_ms") if isinstance(c.get("tolerance_ms"), dict) else {}
+            counts = t.get("counts") if isinstance(t.get("counts"), dict) else {}
+            trow.append([str(c.get("controller")), *[_value_text(c.get(k)) for k in setting_keys],
+                         _interval_text(t, "g"), ", ".join(f"{a} ms: {n}" for a, n in counts.items())])
+        blocks.append(_table(["controller", *setting_keys, "tolerance ms, median [95%]", "draws per tolerance"], trow))
+
+    blocks.append(("h", 2, "Figures"))
+    if not have:
+        blocks.append(("note", "no figures"))
+    for p in have:
+        blocks.append(_figure_block(p, _STUDY_CAPTIONS.get(p.name, "a figure of the study")))
+    blocks.append(("h", 2, "Settings"))
+    blocks.append(_table(["setting", "value"], flatten(spec) or [["(none recorded)", ""]]))
+    blocks.append(_table(["engine", "value"], flatten(eng) or [["(none recorded)", ""]]))
+    return title, blocks, have
+
+
 # ---------------------------------------------------------------------------------------------
 
 
@@ -739,7 +846,7 @@ def write_report(directory, out_html=None, *, replot: bool = False) -> dict:
 
     ``out_html`` defaults to ``DIR/report.html``; the Markdown goes beside it with the
     suffix ``.md``. ``replot`` redraws the figures even if ``plots/`` holds them. Returns
-    ``{"html": path, "markdown": path, "kind": "run"|"sweep", "figures": [png paths]}``.
+    ``{"html": path, "markdown": path, "kind": "run"|"sweep"|"study", "figures": [png paths]}``.
     Raises ParameterError naming ``DIR`` for a directory that is neither kind and naming
     ``--out`` for an output name that does not end in ``.html``.
     """
@@ -753,10 +860,12 @@ def write_report(directory, out_html=None, *, replot: bool = False) -> dict:
     md = out_html.with_suffix(".md")
     if kind == "sweep":
         title, blocks, figures = _sweep_report(d, replot)
+    elif kind == "study":
+        title, blocks, figures = _study_report(d, replot)
     else:
         title, blocks, figures = _run_report(d, kind, replot)
     out_html.parent.mkdir(parents=True, exist_ok=True)
     out_html.write_text(render_html(title, blocks), encoding="utf-8")
     md.write_text(render_markdown(title, blocks, md.parent), encoding="utf-8")
     return {"html": str(out_html.resolve()), "markdown": str(md.resolve()),
-            "kind": "sweep" if kind == "sweep" else "run", "figures": [str(Path(p).resolve()) for p in figures]}
+            "kind": kind if kind in ("sweep", "study") else "run", "figures": [str(Path(p).resolve()) for p in figures]}

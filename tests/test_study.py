@@ -210,3 +210,28 @@ def test_a_rerun_of_the_study_has_nothing_left_to_run(quick):
     _, points = S.plan(spec)
     done = {r["key"] for r in store_rows(out)}
     assert {p.key for p in points} == done  # run_points skips every one of them on a rerun (tests/test_sweep.py)
+
+
+def test_the_study_report_draws_intervals_as_bands(quick, tmp_path, monkeypatch):
+    out, res = quick
+    p = spm("report", out, "--json")
+    assert p.returncode == 0, p.stderr
+    rep = json.loads(p.stdout)
+    assert rep["kind"] == "study" and sorted(f.rsplit("/", 1)[1] for f in rep["figures"]) == sorted(S_FIGS)
+    text = (out / "report.html").read_text()
+    assert "Claims" in text and "inside_boundary_layer" in text and "95% Wilson" in text
+    assert text.count('<img src="data:image/png;base64,') == len(S_FIGS)  # self-contained
+    assert (out / "report.md").is_file()
+    # every interval is a band: one fill_between per controller and panel, across the three payload errors
+    import matplotlib.axes
+
+    from experiments.plots import study_figures
+
+    calls = []
+    real = matplotlib.axes.Axes.fill_between
+    monkeypatch.setattr(matplotlib.axes.Axes, "fill_between",
+                        lambda self, x, *a, **k: calls.append(list(x)) or real(self, x, *a, **k))
+    study_figures(res, tmp_path / "plots")
+    panels = {ctl: len(FIGURE_KEYS) + len(S.CLAIMS_OF[ctl]) + 1 for ctl in ("enhanced", "conventional")}  # +tolerance
+    assert len(calls) == sum(panels.values())
+    assert all(x == [0.0, 0.1, 0.2] for x in calls)

@@ -1,4 +1,4 @@
-"""``spm report DIR``: a self-contained HTML report and a Markdown twin of a run or sweep directory."""
+"""``spm report DIR``: a self-contained HTML report and a Markdown twin of a run, sweep or study directory."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ from ..args import add_json
 class Report:
     name = "report"
     help = ("write DIR/report.html (self-contained, figures embedded) and DIR/report.md for a run directory "
-            "(spm simulate/launch --out) or a sweep directory (spm sweep --out)")
+            "(spm simulate/launch --out), a sweep directory (spm sweep --out) or a study directory (spm study --out)")
 
     def add_arguments(self, p):
-        p.add_argument("dir", metavar="DIR", help="the run or sweep directory")
+        p.add_argument("dir", metavar="DIR", help="the run, sweep or study directory")
         p.add_argument("--out", metavar="FILE.html", default=None,
                        help="write the HTML here instead of DIR/report.html (the Markdown goes beside it)")
         p.add_argument("--replot", action="store_true",
