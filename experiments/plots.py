@@ -681,7 +681,10 @@ def _band(ax, x, ticks, lo, med, hi, color, label, marker, slot=(0, 1)):
 
 
 def _study_panels(cells, panels, title, out_path, ylim01=False):
-    """``panels``: ``[(title, ylabel, fn(cell) -> (lo, median, hi) or None)]``, one subplot each, a band per controller."""
+    """A subplot per entry ``(title, ylabel, fn(cell) -> (lo, median, hi) or None)`` of ``panels``.
+
+    Each controller gets a band (its interval) and its median in every subplot.
+    """
     controllers = list(dict.fromkeys(c["controller"] for c in cells))
     n = len(panels)
     ncols = min(n, 3) if n != 4 else 2

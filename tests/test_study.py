@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
-import numpy as np
+import json
 
+import numpy as np
+import pytest
+
+from engine_support import spm, spm_json, store_rows
+from experiments import study as S
 from experiments.sweep import WALL_CLOCK_FIELDS, Point, run_point
 from hil.disturbance import disturbance_from_option
+from spm_model import ParameterError
 
 
 def test_disturbance_scale_multiplies_every_amplitude_and_one_is_the_same_object():
@@ -35,15 +41,6 @@ def test_a_zero_scaled_disturbance_runs_as_no_disturbance():
 
 # ---------------------------------------------------------------------------------------------
 # The study's specification and its draws
-
-import json  # noqa: E402
-import math  # noqa: E402
-
-import pytest  # noqa: E402
-
-from engine_support import spm, spm_json, store_rows  # noqa: E402
-from experiments import study as S  # noqa: E402
-from spm_model import ParameterError  # noqa: E402
 
 
 def test_draw_seeds_are_deterministic_common_to_cells_and_controllers():
