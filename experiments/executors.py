@@ -38,6 +38,7 @@ import logging
 import os
 import re
 import signal
+import sys
 import threading
 from dataclasses import dataclass
 
@@ -209,7 +210,10 @@ class DaskExecutor:
                 raise ParameterError(spec.option, spec.text, f"no Dask scheduler answered there "
                                                              f"({type(e).__name__}: {e})") from None
         self.address = self.client.scheduler.address
-        self.n_workers = len(self.client.scheduler_info().get("workers", {}))
+        self.n_workers = len(self.client.scheduler_info(n_workers=-1).get("workers", {}))
+        if self.n_workers == 0:  # not an error (workers may join later), but say why nothing moves
+            sys.stderr.write(f"spm: the Dask scheduler at {self.address} has no workers yet; the runs wait for "
+                             f"them\n")
         self.client.subscribe_topic("all", self._on_event)
 
     def _on_event(self, event) -> None:
