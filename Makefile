@@ -1,5 +1,5 @@
 # Set-up and everyday commands. Only Python >= 3.11 and make are needed: `make install`
-# creates .venv and installs the project with its test and plot extras.
+# creates .venv and installs the project with its test, plot and cluster (Dask) extras.
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
