@@ -1,5 +1,5 @@
 # Set-up and everyday commands. Only Python >= 3.11 and make are needed: `make install`
-# creates .venv and installs the project with its test and plot extras.
+# creates .venv and installs the project with its test, plot and cluster (Dask) extras.
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -12,18 +12,21 @@ install: $(STAMP)
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test,plot]'
+	$(BIN)/python -m pip install --quiet -e '.[test,plot,cluster]'
 	@touch $(STAMP)
 
 demo: install
 	$(BIN)/spm demo
 
+# everything: the deterministic part on both cores, then the real-time tests one at a time
+# (they start the servo, the dynamics server, a Dask cluster: in parallel they would spoil each other)
 test: install
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile tests/unit
+	$(BIN)/python -m pytest -q tests/system
 
 # the deterministic part (tests/unit): no real-time processes, under 2 minutes
 test-fast: install
-	$(BIN)/python -m pytest -q tests/unit
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile tests/unit
 
 bench: install
 	$(BIN)/spm bench

@@ -1,9 +1,10 @@
 """Shared fixtures, the hypothesis profile, and the split of the suite; every test is seeded and deterministic.
 
 ``tests/unit``: deterministic tests (virtual time; in-process zenoh sessions and short-lived CLI
-subprocesses at most). ``tests/system``: the real-time tests that start the servo, the dynamics
-server or a launch, marked ``realtime`` here. ``make test-fast`` runs the first, ``make test``
-both. Support code lives in ``tests.support``.
+processes at most), run on both cores by ``make test-fast``. ``tests/system``: the tests that start
+real processes and services in real time (the servo, the dynamics server, a launch, a Dask
+cluster), marked ``realtime`` here, run one at a time. ``make test`` runs both. Support code
+lives in ``tests.support``.
 """
 
 from __future__ import annotations
@@ -32,3 +33,12 @@ def pytest_collection_modifyitems(config, items):
 @pytest.fixture(scope="session")
 def model() -> PlatformModel:
     return _MODEL
+
+
+@pytest.fixture(scope="session")
+def quick_reference(tmp_path_factory):
+    """The quick sweep on the local process pool (in this process, before any Dask): ``(out_dir, result)``."""
+    from experiments.sweep import quick_config, sweep
+
+    out = tmp_path_factory.mktemp("quick-reference") / "pool"
+    return out, sweep(quick_config(), out, workers=2, progress=False)
