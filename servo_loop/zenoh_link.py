@@ -8,7 +8,9 @@ FK checks, each rejection counted); the newest accepted one is used. The state i
 liveliness token is watched through a FIFO channel polled every tick: when it goes (the server
 died, or its link did), ``server_lost`` tells the loop to fall back at once instead of waiting
 for the snapshot age, and the gate forgets the lost server's sequence numbers so that a
-restarted one is taken up. Every payload that arrives on the snapshot key is also counted, by a
+restarted one is taken up. Every state the link publishes is kept (``StateHistory``), so that
+the gate can check each snapshot against the state it answers and the servo's own model
+(``protocol.plausibility``). Every payload that arrives on the snapshot key is also counted, by a
 second subscriber on a ring of ``COUNT_DEPTH`` drained every tick (no Python callback either: a
 callback takes the GIL from a zenoh thread and can stall the loop, docs/architecture.md):
 ``superseded = arrived - offered`` is what the snapshot ring
@@ -25,6 +27,7 @@ from protocol.gate import REJECTION_REASONS, SnapshotGate
 from protocol.keys import Keys
 from protocol.link import DynamicsLink
 from protocol.messages import DynamicsSnapshot, ServoState
+from protocol.plausibility import PlausibilityBounds, PlausibilityCheck, StateHistory
 
 COUNT_DEPTH = 4096  # arrivals counted exactly while fewer than this arrive between two ticks
 
@@ -38,10 +41,15 @@ class ZenohLink(DynamicsLink):
 
     name = "zenoh"
 
-    def __init__(self, session: zenoh.Session, keys: Keys, run_id: int, ring_depth: int = 8):
+    def __init__(self, session: zenoh.Session, keys: Keys, run_id: int, ring_depth: int = 8, model=None,
+                 bounds: PlausibilityBounds | None = None):
+        """``model``: the servo's ``PlatformModel``; with it every snapshot is also checked for plausibility
+        against the states this link published (``protocol.plausibility``; ``bounds`` default from the model)."""
         self.session = session
         self.keys = keys
-        self.gate = SnapshotGate(run_id)
+        self.history = StateHistory()
+        check = None if model is None else PlausibilityCheck(model, self.history, bounds)
+        self.gate = SnapshotGate(run_id, plausibility=check)
         self.ring_depth = ring_depth
         self._handles = []
         self._closed = False
@@ -88,6 +96,7 @@ class ZenohLink(DynamicsLink):
     def counts(self) -> dict:
         c = dict(self.gate.counts)
         c["accepted"] = self.gate.accepted
+        c["resynced"] = self.gate.resynced
         c["offered"] = self.gate.offered
         c["arrived"] = self.arrived
         c["superseded"] = max(0, self.arrived - self.gate.offered)  # overwritten in the ring between ticks
@@ -133,6 +142,7 @@ class ZenohLink(DynamicsLink):
         return best
 
     def publish(self, state: ServoState, now_ns: int) -> None:
+        self.history.record(state)  # what the snapshots answering it are checked against
         try:
             self.pub.put(self._encode(state))
             self.published += 1

@@ -244,6 +244,18 @@ def _task_mass_matrix(model, R, arms, units, lengths, Mx, scratch):
 
 
 @njit(cache=True, nogil=True)
+def gravity_wrench(model, R, arms, units, lengths, gvec, zero6, out):
+    """The task-space gravity load ``Gx = Q(0, 0)`` (6,) at the pose ``leg_geometry`` gave ``R, arms, units, lengths``.
+
+    ``zero6`` is a (6,) scratch the kernel zeroes (the twist and its rate). ``J^T G = Gx``
+    holds for the joint-space ``G`` of ``joint_space_dynamics`` at the same pose.
+    """
+    for k in range(6):
+        zero6[k] = 0.0
+    _generalized_force(model, R, arms, units, lengths, zero6, zero6, gvec, out)
+
+
+@njit(cache=True, nogil=True)
 def passive_leg_force(model, lengths, ldot, out):
     """Actuator-side passive forces (N, each (6,)): viscous + Coulomb friction minus the end-stop bumper.
 
