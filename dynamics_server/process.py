@@ -27,6 +27,7 @@ import dataclasses
 import faulthandler
 import json
 import os
+import secrets
 import signal
 import sys
 import time
@@ -46,6 +47,7 @@ if TYPE_CHECKING:
 
 CONFIG_NAME = "server_config.json"
 SEED_MAX = 2 ** 32 - 1
+SERVER_ID_MAX_CHARS = 64  # protocol.messages: the configured id plus "/" and 8 hex digits of this start
 
 
 @dataclass(frozen=True)
@@ -62,8 +64,10 @@ class ServerConfig:
     extra_compute: str = "none"
     server_id: str = "dynamics-server"
     run_dir: str | None = None
-    auth_file: str | None = None  # JSON {"usrpwd": {...}, "tls": {...}} (protocol.zenoh_config.security_from_file)
+    auth_file: str | None = None  # the run's credentials file (protocol.credentials), role "dynamics"
+    no_auth: bool = False  # explicitly without credentials (loopback only still): tests and experiments
     allow_remote: bool = False
+    run_id: int | None = None  # the run served: states and run control of other runs are refused and counted
 
     def __post_init__(self):
         from protocol.keys import validate_namespace
@@ -76,11 +80,23 @@ class ServerConfig:
         DelayModel.parse(self.extra_compute, "--extra-compute")
         real("--drop-probability", self.drop_probability, 0.0, 1.0, what="a probability")
         integer("--seed", self.seed, 0, SEED_MAX)
-        text("--server-id", self.server_id, min_chars=1, max_chars=64)
+        text("--server-id", self.server_id, min_chars=1, max_chars=SERVER_ID_MAX_CHARS - 9)
         directory_path("--run-dir", self.run_dir)
         if self.auth_file is not None and not isinstance(self.auth_file, str):
             raise OptionError("--auth-file", self.auth_file, "must be a file name or null")
         boolean("--allow-remote", self.allow_remote)
+        boolean("--no-auth", self.no_auth)
+        if self.run_id is not None:
+            integer("--run-id", self.run_id, 0, 2 ** 64 - 1)
+        if self.auth_file is not None:  # its format and its owner-only modes, before anything starts
+            from protocol.credentials import load_credentials
+
+            load_credentials(self.auth_file, "--auth-file")
+        if self.auth_file is None and not self.no_auth:
+            raise OptionError("--auth-file", None, "the server needs the run's credentials file (spm credentials DIR "
+                                                   "makes one; spm launch passes its own), or --no-auth")
+        if self.auth_file is not None and self.no_auth:
+            raise OptionError("--no-auth", True, "contradicts --auth-file: give one of them")
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=1)
@@ -113,7 +129,9 @@ class ServerStats:
         self.published = 0
         self.dropped = 0
         self.delayed = 0
-        self.decode_errors = 0
+        self.decode_errors = 0  # undecodable servo states and run-control messages
+        self.foreign_states = 0  # well-formed states of another run: not computed from
+        self.control_rejected = {"undecodable": 0, "foreign_run": 0}  # run-control messages not obeyed
         self.fk_failed = 0
         self.publish_errors = 0
         self.states_seen = 0
@@ -136,7 +154,8 @@ class ServerStats:
             return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
         return {"cycles": self.cycles, "published": self.published, "dropped": self.dropped,
-                "delayed": self.delayed, "decode_errors": self.decode_errors, "fk_failed": self.fk_failed,
+                "delayed": self.delayed, "decode_errors": self.decode_errors, "foreign_states": self.foreign_states,
+                "control_rejected": dict(self.control_rejected), "fk_failed": self.fk_failed,
                 "publish_errors": self.publish_errors,
                 "states_seen": self.states_seen, "compute_us": pct(self.compute_us), "cycle_us": pct(self.cycle_us),
                 "longest_cycle_gap_ms": self.longest_gap_ms}
@@ -192,6 +211,8 @@ class DynamicsServer:
         # sequence numbers start at the wall clock's microseconds, so a restarted server continues
         # above its predecessor's and the servo's gate does not take its snapshots for replays
         self._seq = time.time_ns() // 1000
+        # this start's own id: a restarted server is told apart from its predecessor in every snapshot
+        self.server_id = f"{cfg.server_id}/{secrets.token_hex(4)}"
 
     def warm_up(self) -> None:
         from protocol import codec
@@ -209,11 +230,15 @@ class DynamicsServer:
         while m is not None:
             try:
                 rc = decode_control(m.payload.to_bytes())
-                if rc.command == "shutdown":
-                    self.stop = True
-                    self.stop_reason = f"run control shutdown: {rc.reason}"
             except DecodeError:
                 self.stats.decode_errors += 1
+                self.stats.control_rejected["undecodable"] += 1
+            else:
+                if self.cfg.run_id is not None and rc.run_id != self.cfg.run_id:
+                    self.stats.control_rejected["foreign_run"] += 1  # a command for another run: not ours to obey
+                elif rc.command == "shutdown":
+                    self.stop = True
+                    self.stop_reason = f"run control shutdown: {rc.reason}"
             m = ports.control.try_recv()
 
     def run(self, ports: Ports) -> dict:
@@ -224,7 +249,7 @@ class DynamicsServer:
         from protocol.messages import DynamicsSnapshot
 
         snap = DynamicsSnapshot.empty()
-        snap.server_id = self.cfg.server_id
+        snap.server_id = self.server_id
         c = self.computer
         st = self.stats
         latest = None
@@ -258,12 +283,18 @@ class DynamicsServer:
             s = ports.states.try_recv()
             if s is not None:
                 try:
-                    latest = decode_servo_state(s.payload.to_bytes())
-                    latest_arrival = time.monotonic_ns()
-                    st.states_seen += 1
+                    state = decode_servo_state(s.payload.to_bytes())
                 except DecodeError:
                     st.decode_errors += 1
                     s = None
+                else:
+                    if self.cfg.run_id is not None and state.run_id != self.cfg.run_id:
+                        st.foreign_states += 1
+                        s = None
+                    else:
+                        latest = state
+                        latest_arrival = time.monotonic_ns()
+                        st.states_seen += 1
             idle = latest is None or time.monotonic_ns() - latest_arrival > IDLE_AFTER_NS
             if idle or (self.timing.kind == "fast" and s is None):
                 service(time.monotonic_ns())
@@ -329,13 +360,17 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
                                                      "TLS certificates (docs/security.md)")
     p.add_argument("--allow-remote", action="store_true", default=None,
                    help="permit non-loopback endpoints (multi-host use)")
+    p.add_argument("--no-auth", action="store_true", default=None,
+                   help="run without credentials (still loopback only): every local process could then join")
+    p.add_argument("--run-id", type=int, default=None, help="the run served (states and run control of other runs "
+                                                            "are refused and counted)")
     return p
 
 
 _ARG_FIELDS = {"namespace": "namespace", "listen": "listen", "connect": "connect", "timing": "timing", "seed": "seed",
                "publish_delay": "publish_delay", "drop_probability": "drop_probability",
                "extra_compute": "extra_compute", "server_id": "server_id", "run_dir": "run_dir",
-               "auth_file": "auth_file", "allow_remote": "allow_remote"}
+               "auth_file": "auth_file", "allow_remote": "allow_remote", "no_auth": "no_auth", "run_id": "run_id"}
 
 
 def config_from_args(a) -> ServerConfig:
@@ -353,6 +388,11 @@ def config_from_args(a) -> ServerConfig:
         v = getattr(a, arg)
         if v is not None:
             base[fld] = tuple(v) if fld in ("listen", "connect") else v
+    # either of the two on the command line replaces the file's choice; both at once contradict
+    if a.auth_file is not None and not a.no_auth:
+        base["no_auth"] = False
+    elif a.no_auth and a.auth_file is None:
+        base["auth_file"] = None
     return ServerConfig(**base)
 
 
@@ -364,8 +404,8 @@ def main(argv=None, args=None) -> int:
         from protocol.zenoh_config import secure_settings
 
         keys = Keys(cfg.namespace)
-        settings = secure_settings(cfg.auth_file, listen=cfg.listen, connect=cfg.connect,
-                                   allow_remote=cfg.allow_remote)
+        settings = secure_settings(cfg.auth_file, role="dynamics", namespace=cfg.namespace, listen=cfg.listen,
+                                   connect=cfg.connect, allow_remote=cfg.allow_remote)
     except (ValidationError, SetupError) as e:
         sys.stderr.write(f"dynamics-server: error: {e}\n")
         return 2
@@ -381,7 +421,8 @@ def main(argv=None, args=None) -> int:
     server.warm_up()
     summary = serve(server, cfg, keys, settings)
     summary.update({"config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.__dict__.items()},
-                    "timing": server.timing.text(), "exit_reason": server.stop_reason or "stopped"})
+                    "timing": server.timing.text(), "exit_reason": server.stop_reason or "stopped",
+                    "server_id": server.server_id})
     if cfg.run_dir:
         (Path(cfg.run_dir) / "dynamics_server.json").write_text(json.dumps(summary, indent=1) + "\n")
     return 0
@@ -403,7 +444,7 @@ def serve(server: DynamicsServer, cfg: ServerConfig, keys, settings) -> dict:
                 congestion_control=zenoh.CongestionControl.DROP)))
         stack.enter_context(session.liveliness().declare_token(keys.alive_dynamics))
         line = {"event": "ready", "role": "dynamics_server", "pid": os.getpid(), "endpoints": listening_endpoints(session),
-                "namespace": cfg.namespace, "timing": server.timing.text()}
+                "namespace": cfg.namespace, "timing": server.timing.text(), "server_id": server.server_id}
         if cfg.run_dir:
             Path(cfg.run_dir).mkdir(parents=True, exist_ok=True)
             (Path(cfg.run_dir) / "dynamics_server.endpoints.json").write_text(json.dumps(line) + "\n")

@@ -101,10 +101,12 @@ def bench_servo(quick: bool = False) -> dict:
 
 
 def bench_transport(quick: bool = False) -> dict:
-    """Snapshot codec and zenoh one-way latency between two processes on loopback."""
-    from .bench_rt import codec_us, zenoh_one_way
+    """Snapshot codec; zenoh one-way latency between two processes on loopback and session start-up, with the
+    run's authentication and access control (``zenoh_one_way_us``, as a launch runs) and without."""
+    from .bench_rt import codec_us, zenoh_auth_cost
 
-    return {"codec_us": codec_us(1000 if quick else 5000), "zenoh_one_way_us": zenoh_one_way(500 if quick else 3000)}
+    return {"codec_us": codec_us(1000 if quick else 5000),
+            **zenoh_auth_cost(600 if quick else 3000, rounds=1 if quick else 6, opens=2 if quick else 3)}
 
 
 def bench_loop(quick: bool = False) -> dict:

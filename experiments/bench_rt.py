@@ -1,7 +1,9 @@
 """Real-time benchmarks behind ``spm bench``: zenoh one-way latency, codec cost, the servo loop's timing.
 
 ``zenoh_one_way``: a sink process subscribes on loopback and reports, for every snapshot, its
-arrival time minus the publish time stamped in it (one host, one CLOCK_MONOTONIC). The loop
+arrival time minus the publish time stamped in it (one host, one CLOCK_MONOTONIC);
+``zenoh_auth_cost`` runs it with and without the run's authentication and access control,
+alternated, and times session start-up for both. The loop
 comparison runs a bare loop on the same absolute deadlines (sleep-then-spin clock, nothing
 done per tick) before and after a real ``spm launch`` run, so the servo's wake-up latency can
 be put beside the machine's own in one benchmark run.
@@ -25,14 +27,25 @@ def _pct(a) -> dict:
     return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
-def sink_main(n: int, timeout_s: float) -> None:
-    """The sink process: print its endpoint, receive ``n`` snapshots, print one-way latencies (us)."""
+BENCH_NAMESPACE = "spm-bench"  # the benchmark's keys: the snapshot key of this namespace, as in a run
+
+
+def sink_main(n: int, timeout_s: float, credentials: str | None = None) -> None:
+    """The sink process: print its endpoint, receive ``n`` snapshots, print one-way latencies (us).
+
+    ``credentials``: a credentials file (``protocol.credentials``); the sink then authenticates
+    as the servo and applies the run's access control, exactly as the servo process does.
+    """
     import zenoh
 
     from protocol.codec import decode_snapshot
-    from protocol.zenoh_config import listening_endpoints, open_session
+    from protocol.keys import Keys
+    from protocol.zenoh_config import listening_endpoints, open_session, secure_settings
 
-    with open_session() as s, s.declare_subscriber("spm-bench/snap", zenoh.handlers.FifoChannel(4096)) as sub:
+    settings = secure_settings(credentials, role="servo" if credentials else None,
+                               namespace=BENCH_NAMESPACE if credentials else None)
+    with open_session(settings) as s, \
+            s.declare_subscriber(Keys(BENCH_NAMESPACE).snapshot, zenoh.handlers.FifoChannel(4096)) as sub:
         print(json.dumps({"endpoints": listening_endpoints(s)}), flush=True)
         lat = []
         end = time.monotonic() + timeout_s
@@ -45,20 +58,37 @@ def sink_main(n: int, timeout_s: float) -> None:
         print(json.dumps({"latency_us": lat}), flush=True)
 
 
-def zenoh_one_way(n: int = 3000, rate_hz: float = 400.0) -> dict:
-    """One-way latency of a snapshot between two processes on loopback (us)."""
+def zenoh_one_way(n: int = 3000, rate_hz: float = 400.0, credentials: str | None = None,
+                  opens: int = 0) -> dict:
+    """One-way latency of a snapshot between two processes on loopback (us), and session start-up (ms).
+
+    ``credentials``: both sides authenticate (the sink as the servo, the source as the dynamics
+    server) under the run's access control, as a launch does; None: plain sessions. ``opens``:
+    before the stream, the source opens (until linked to the sink: ``require_connect``) and
+    closes that many sessions, each timed: ``open_ms``.
+    """
     import zenoh
 
     from protocol.codec import encode
+    from protocol.keys import Keys
     from protocol.messages import DynamicsSnapshot
-    from protocol.zenoh_config import ZenohSettings, open_session
+    from protocol.zenoh_config import open_session, secure_settings
 
-    p = subprocess.Popen([sys.executable, "-m", "experiments.bench_rt", "sink", str(n)], stdout=subprocess.PIPE,
-                         text=True)
+    argv = [sys.executable, "-m", "experiments.bench_rt", "sink", str(n)] + ([credentials] if credentials else [])
+    p = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True)
+    open_ms = []
     try:
         eps = json.loads(p.stdout.readline())["endpoints"]
-        with open_session(ZenohSettings(listen=(), connect=tuple(eps))) as s, \
-                s.declare_publisher("spm-bench/snap", express=True, priority=zenoh.Priority.REAL_TIME,
+        settings = secure_settings(credentials, role="dynamics" if credentials else None,
+                                   namespace=BENCH_NAMESPACE if credentials else None, listen=(),
+                                   connect=tuple(eps), require_connect=True, connect_timeout_ms=20_000)
+        for _ in range(opens):
+            t0 = time.perf_counter_ns()
+            s = open_session(settings)
+            open_ms.append((time.perf_counter_ns() - t0) / 1e6)
+            s.close()
+        with open_session(settings) as s, \
+                s.declare_publisher(Keys(BENCH_NAMESPACE).snapshot, express=True, priority=zenoh.Priority.REAL_TIME,
                                     congestion_control=zenoh.CongestionControl.DROP) as pub:
             time.sleep(0.5)  # let the subscription propagate
             snap = DynamicsSnapshot.empty()
@@ -77,7 +107,47 @@ def zenoh_one_way(n: int = 3000, rate_hz: float = 400.0) -> dict:
     finally:
         p.wait(30)
     lat = np.array(out["latency_us"])[100:]  # the first ones wait for the subscription to settle
-    return {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "n": int(lat.size)}
+    return {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "n": int(lat.size),
+            "latency_us": lat, "open_ms": open_ms}
+
+
+def zenoh_auth_cost(n: int = 3000, rounds: int = 6, opens: int = 3) -> dict:
+    """What authentication and access control cost: plain and authenticated runs alternated, ``rounds`` each.
+
+    Each round runs ``zenoh_one_way`` plain, then with the run's credentials (``n / rounds``
+    snapshots each), so that a load on this shared machine weighs on both alike. Returns the
+    ``spm bench`` keys: ``zenoh_one_way_us`` (authenticated, as a launch runs: p50/p99 over all
+    rounds), ``zenoh_one_way_plain_us``, ``zenoh_auth_latency_ratio`` (the median over the
+    rounds of p50 authenticated / p50 plain, each pair measured back to back),
+    ``zenoh_auth_latency_ratios`` (each round's) and ``zenoh_session_open_ms`` (``auth`` and
+    ``plain``: p50/p99/max of the time to open a session until it is linked to the sink).
+    """
+    import tempfile
+
+    from protocol.credentials import create_credentials
+
+    per = max(300, n // rounds)
+    lat = {"plain": [], "auth": []}
+    opened = {"plain": [], "auth": []}
+    ratios = []
+    with tempfile.TemporaryDirectory(prefix="spm-bench-") as d:
+        creds = str(create_credentials(d))
+        for _ in range(rounds):
+            p50 = {}
+            for kind, c in (("plain", None), ("auth", creds)):
+                r = zenoh_one_way(per, credentials=c, opens=opens)
+                lat[kind].append(r["latency_us"])
+                opened[kind] += r["open_ms"]
+                p50[kind] = r["p50"]
+            ratios.append(p50["auth"] / p50["plain"])
+
+    def summary(a):
+        a = np.concatenate(a)
+        return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "n": int(a.size)}
+
+    return {"zenoh_one_way_us": summary(lat["auth"]), "zenoh_one_way_plain_us": summary(lat["plain"]),
+            "zenoh_auth_latency_ratio": float(np.median(ratios)), "zenoh_auth_latency_ratios": ratios,
+            "zenoh_session_open_ms": {k: _pct(v) for k, v in opened.items()}}
 
 
 def codec_us(n: int = 5000) -> float:
@@ -162,4 +232,4 @@ def loop_comparison(seconds: float = 6.0, quick: bool = False) -> dict:
 
 if __name__ == "__main__":
     if len(sys.argv) >= 2 and sys.argv[1] == "sink":
-        sink_main(int(sys.argv[2]), 60.0)
+        sink_main(int(sys.argv[2]), 60.0, sys.argv[3] if len(sys.argv) > 3 else None)

@@ -42,6 +42,16 @@ from spm_model import OptionError
 
 from . import metrics
 
+CREDENTIALS_DIR = "credentials"  # RUN_DIR/credentials/: the run's credentials.json and users.txt, owner only
+
+#: ``spm launch`` / ``spm demo`` exit codes (documented in docs/experiments.md)
+EXIT_OK = 0  # the run ended at its end (or on the user's stop, then EXIT_INTERRUPTED)
+EXIT_FAILED = 1  # a process failed (exit code not 0) or was left running
+EXIT_BAD_INPUT = 2  # refused before anything started (one line names the option)
+EXIT_SUPERVISOR_STOP = 3  # the supervisor stopped the platform
+EXIT_ENDED_EARLY = 4  # a process ended the run early: a signal to it, a run-control message not the launcher's, ...
+EXIT_INTERRUPTED = 130  # the user's Ctrl-C / SIGTERM to the launcher: everything stopped cleanly
+
 
 @dataclass(frozen=True)
 class LaunchOptions(RunConfig):
@@ -75,12 +85,10 @@ class LaunchOptions(RunConfig):
             from protocol.keys import validate_namespace
 
             validate_namespace(self.namespace)
-        if self.auth_file is not None and not Path(self.auth_file).is_file():
-            raise OptionError("--auth-file", self.auth_file, "must be an existing JSON file")
-        if self.auth_file is not None:  # malformed security settings fail here, before anything starts
+        if self.auth_file is not None:  # malformed or unsafe credentials fail here, before anything starts
             from protocol.zenoh_config import secure_settings
 
-            secure_settings(self.auth_file)
+            secure_settings(self.auth_file, role="launcher")
         run_limits.check("--record-every", self.record_every, "record_every")
         run_limits.check("--ready-timeout", self.ready_timeout_s, "ready_timeout_s")
         run_limits.check("--stale-after", self.stale_after_ms, "stale_after_ms")
@@ -184,24 +192,28 @@ def launch(opts: LaunchOptions, log=lambda s: print(s, file=sys.stderr), watch=N
     setup = RunSetup(opts)  # validates the trajectory (stroke), controller and drive options up front
     run_dir = _run_dir(opts)
     run_dir.mkdir(parents=True, exist_ok=True)
+    from protocol.credentials import create_credentials
     from protocol.messages import new_run_id
 
     run_id = new_run_id()
     ns = opts.namespace or f"spm/run{run_id:016x}"
+    # every run its own credentials (a 0700 directory, 0600 files) unless the user brings theirs
+    auth_file = opts.auth_file or str(create_credentials(run_dir / CREDENTIALS_DIR))
     base = {f.name for f in dataclasses.fields(RunConfig)}
     run_cfg = {k: v for k, v in dataclasses.asdict(opts).items() if k in base}
     servo_cfg = ServoProcessConfig(run=run_cfg, namespace=ns, rt={"enabled": opts.rt, "priority": opts.rt_priority,
                                                                   "cpus": list(opts.rt_cpus), "spin_us": opts.spin_us},
-                                   auth_file=opts.auth_file, run_id=run_id, stale_after_ms=opts.stale_after_ms,
+                                   auth_file=auth_file, run_id=run_id, stale_after_ms=opts.stale_after_ms,
                                    fallback_after_ms=opts.fallback_after_ms, record_every=opts.record_every,
                                    rearm={} if opts.rearm else None)
     (run_dir / CONFIG_NAME).write_text(servo_cfg.to_json() + "\n")
     launch_info = {"options": {k: (v if not isinstance(v, float) or math.isfinite(v) else None)
                                for k, v in dataclasses.asdict(opts).items()},
-                   "namespace": ns, "run_id": run_id, "run_dir": str(run_dir)}
+                   "namespace": ns, "run_id": run_id, "run_dir": str(run_dir), "credentials": auth_file}
     server_cfg = ServerConfig(namespace=ns, timing=opts.dynamics_timing, seed=opts.seed,
                               publish_delay=opts.publish_delay, drop_probability=opts.drop_probability,
-                              extra_compute=opts.extra_compute, run_dir=str(run_dir), auth_file=opts.auth_file)
+                              extra_compute=opts.extra_compute, run_dir=str(run_dir), auth_file=auth_file,
+                              run_id=run_id)
     (run_dir / SERVER_CONFIG_NAME).write_text(server_cfg.to_json() + "\n")
     py = sys.executable
     server_argv = [py, "-m", "dynamics_server", "--config", str(run_dir / SERVER_CONFIG_NAME)]
@@ -223,7 +235,7 @@ def launch(opts: LaunchOptions, log=lambda s: print(s, file=sys.stderr), watch=N
         launch_info["endpoints"] = {"dynamics_server": ready_s["endpoints"], "servo": ready_v["endpoints"]}
         launch_info["pids"] = {"dynamics_server": server.p.pid, "servo": servo.p.pid}
         (run_dir / "launch.json").write_text(json.dumps(launch_info, indent=1) + "\n")
-        session, control = _control_session(stack, ns, ready_s["endpoints"] + ready_v["endpoints"], opts.auth_file)
+        session, control = _control_session(stack, ns, ready_s["endpoints"] + ready_v["endpoints"], auth_file)
         if not _wait_liveliness(session, ns, timeout_s=10.0):
             raise RuntimeError("both processes announced ready but their liveliness tokens did not appear")
         log(f"spm launch: both processes ready after {time.monotonic() - t_start:.1f} s; running "
@@ -244,14 +256,59 @@ def launch(opts: LaunchOptions, log=lambda s: print(s, file=sys.stderr), watch=N
                 watch(launch_info["pids"])
             time.sleep(0.05)
         rc_servo = servo.finish(15.0)
+        server_left_first = server.p.poll() is not None  # it ended before the launcher asked it to
         _send(control, run_id, "shutdown", "run over")
         rc_server = server.finish(10.0)
         summary = summarize_run(run_dir, setup, opts, rc_servo, rc_server, interrupted["sig"])
         summary["left_running"] = [c.name for c in (server, servo) if c.group_alive()]
+        summary["ended_early"] = ended_early(summary, interrupted["sig"] is not None, server_left_first)
+        summary["exit_code"] = exit_code(summary)
         (run_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=float) + "\n")
         if opts.plots and summary.get("ticks"):
             _plots(run_dir, summary, setup)
         return summary
+
+
+def ended_early(summary: dict, interrupted: bool, server_left_first: bool) -> dict | None:
+    """``{"process", "why", "processes"}`` when a process ended the run early, for a reason other than the run's
+    end or the user's stop; ``processes`` maps every such process to its reason, ``process`` is the first.
+
+    The servo: any end but the run's end, a supervisor stop (or a failed re-arm) and, when the
+    user interrupted the launcher, the launcher's own stop; so a SIGTERM sent to the servo alone,
+    or a run-control stop the launcher never sent, is named. The server: leaving before the
+    launcher's ``shutdown`` (its own summary says why, e.g. a run-control message or a signal).
+    """
+    codes = summary.get("exit_codes") or {}
+    found = {}
+    why = summary.get("servo_exit_reason")
+    if why is None and codes.get("servo") not in (0, None):
+        found["servo"] = f"exit code {codes.get('servo')} without a summary"
+    elif why is not None:
+        own = why == "end of run" or why.startswith(("supervisor:", "re-arm failed"))
+        if not own and not (interrupted and why.startswith("run control stop: launcher got")):
+            found["servo"] = why
+    if server_left_first:
+        found["dynamics_server"] = (summary.get("dynamics_server_exit_reason")
+                                    or f"exit code {codes.get('dynamics_server')}")
+    if not found:
+        return None
+    first = next(iter(found))
+    return {"process": first, "why": found[first], "processes": found}
+
+
+def exit_code(summary: dict) -> int:
+    """The launch's exit code (the ``EXIT_*`` table at the top of this module)."""
+    codes = summary.get("exit_codes") or {}
+    clean = codes.get("servo") == 0 and codes.get("dynamics_server") == 0 and not summary.get("left_running")
+    if summary.get("interrupted_by"):
+        return EXIT_INTERRUPTED if clean else EXIT_FAILED
+    if summary.get("ended_early"):
+        return EXIT_ENDED_EARLY
+    if not clean:
+        return EXIT_FAILED
+    if summary.get("supervisor_stop_s") is not None:
+        return EXIT_SUPERVISOR_STOP
+    return EXIT_OK
 
 
 def _catch_signals(stack: contextlib.ExitStack, interrupted: dict) -> None:
@@ -271,7 +328,8 @@ def _control_session(stack: contextlib.ExitStack, ns, endpoints, auth_file):
     from protocol.keys import Keys
     from protocol.zenoh_config import open_session, secure_settings
 
-    s = stack.enter_context(open_session(secure_settings(auth_file, listen=(), connect=tuple(endpoints))))
+    s = stack.enter_context(open_session(secure_settings(auth_file, role="launcher", namespace=ns, listen=(),
+                                                         connect=tuple(endpoints))))
     pub = stack.enter_context(s.declare_publisher(Keys(ns).control, express=True,
                                                   congestion_control=zenoh.CongestionControl.BLOCK))
     return s, pub
@@ -369,6 +427,11 @@ def summarize_run(run_dir: Path, setup: RunSetup, opts: LaunchOptions, rc_servo,
         "rearms": servo.get("rearms"),
         "rt": servo.get("rt"),
         "servo_exit_reason": servo.get("exit_reason"),
+        "dynamics_server_exit_reason": server.get("exit_reason"),
+        "run_control_rejected": {"servo": {k: v for k, v in (servo.get("run_control") or {}).items()
+                                           if k != "accepted"},
+                                 "dynamics_server": server.get("control_rejected")},
+        "dynamics_server_id": server.get("server_id"),
         "run_dir": str(run_dir),
     })
     s.update({k: v for k, v in out.items() if k not in s})

@@ -53,7 +53,8 @@ def monitor(endpoints, namespace, duration_s: float | None, as_json: bool, out=s
     last = None
     t0 = time.monotonic()
     max_s = 0.0
-    with open_session(secure_settings(auth_file, listen=(), connect=tuple(endpoints))) as s, \
+    settings = secure_settings(auth_file, role="monitor", namespace=namespace, listen=(), connect=tuple(endpoints))
+    with open_session(settings) as s, \
             s.declare_subscriber(Keys(namespace).telemetry, zenoh.handlers.FifoChannel(1024)) as sub:
         try:
             while duration_s is None or time.monotonic() - t0 < duration_s:

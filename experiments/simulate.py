@@ -132,7 +132,8 @@ def simulate(opts: RunOptions, setup: SimulationSetup | None = None, warm: bool 
         "link": loop.link.counts,
         "over_travel_events": loop.drive.over_travel_events if isinstance(loop.drive, SimulatedDrive) else None,
         "compensation": opts.compensation,
-        "supervisor": loop.supervisor.verdict.describe() if loop.supervisor is not None else None,
+        "supervisor": None if loop.supervisor is None else {**loop.supervisor.verdict.describe(),
+                                                            "snapshot": loop.stop_snapshot},
         "stopped_reason": stats.stopped_reason,
         "update_us_p50": float(np.median(cols["update_us"])),
     })

@@ -35,7 +35,7 @@ from spm_model import OptionError
 __all__ = [
     "DEFAULT_LISTEN", "PROTOCOLS", "EndpointDiscoveryError", "TlsSettings", "UserPassword", "ZenohSettings",
     "build_config", "effective_config", "is_loopback_endpoint", "listening_endpoints", "open_session",
-    "parse_endpoint", "policy_violations", "secure_settings", "security_from_file", "with_security",
+    "parse_endpoint", "policy_violations", "secure_settings", "security_from_file",
     "write_usrpwd_dictionary",
 ]
 
@@ -251,6 +251,9 @@ class ZenohSettings:
         is reached within ``connect_timeout_ms``. Otherwise zenoh keeps retrying in the background.
     connect_timeout_ms : int
         ``connect/timeout_ms`` (ms), > 0: how long opening waits for the connect endpoints.
+    access_control : dict or None
+        zenoh's ``access_control`` section, as ``protocol.credentials.access_control`` builds it
+        for a run (role-based deny rules); it needs ``auth`` (the rules match authenticated users).
     """
 
     mode: str = "peer"
@@ -266,6 +269,7 @@ class ZenohSettings:
     tls: TlsSettings | None = None
     require_connect: bool = False
     connect_timeout_ms: int = 2000
+    access_control: dict | None = field(default=None, compare=False)
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -324,6 +328,12 @@ class ZenohSettings:
         if isinstance(self.connect_timeout_ms, bool) or not isinstance(self.connect_timeout_ms, int) \
                 or not 0 < self.connect_timeout_ms <= 600_000:
             raise OptionError("connect_timeout_ms", self.connect_timeout_ms, "must be an int in 1..600000 (ms)")
+        if self.access_control is not None:
+            if not isinstance(self.access_control, dict) or self.access_control.get("enabled") is not True:
+                raise OptionError("access_control", self.access_control, "must be an enabled zenoh access_control "
+                                                                         "section (protocol.credentials)")
+            if self.auth is None and self.tls is None:
+                raise OptionError("access_control", "<rules>", "matches authenticated users: needs auth or tls")
 
 
 def write_usrpwd_dictionary(path: str | os.PathLike, credentials: Mapping[str, str]) -> str:
@@ -400,6 +410,8 @@ def build_config(settings: ZenohSettings | None = None) -> zenoh.Config:
         if s.auth.dictionary_file is not None:
             _require_file("auth.dictionary_file", s.auth.dictionary_file)
             put("transport/auth/usrpwd/dictionary_file", s.auth.dictionary_file)
+    if s.access_control is not None:
+        put("access_control", s.access_control)
     if s.tls is not None:
         t = s.tls
         _require_file("tls.root_ca_certificate", t.root_ca_certificate)
@@ -426,7 +438,7 @@ _EFFECTIVE_KEYS = (
     "transport/auth/usrpwd/password", "transport/auth/usrpwd/dictionary_file", "transport/link/protocols",
     "transport/link/tls/root_ca_certificate", "transport/link/tls/listen_certificate",
     "transport/link/tls/connect_certificate", "transport/link/tls/enable_mtls",
-    "transport/link/tls/verify_name_on_connect",
+    "transport/link/tls/verify_name_on_connect", "access_control/enabled", "access_control/default_permission",
 )
 # sessions opened by open_session, by zenoh id: their configuration as read back before opening
 _OPENED: "OrderedDict[str, tuple[dict, bool]]" = OrderedDict()
@@ -603,46 +615,46 @@ def listening_endpoints(session: zenoh.Session, timeout_s: float = 2.0) -> list[
     return found
 
 
-def security_from_file(path: str | os.PathLike | None) -> tuple[UserPassword | None, TlsSettings | None]:
-    """Authentication settings from one JSON file: the single place multi-host security is configured.
+def security_from_file(path: str | os.PathLike | None, role: str | None = None,
+                       option: str = "--auth-file") -> tuple[UserPassword | None, TlsSettings | None]:
+    """A role's authentication from a run's credentials file (``protocol.credentials``): ``(usrpwd, tls)``.
 
-    ``{"usrpwd": {"user", "password", "dictionary_file"}, "tls": {"root_ca_certificate",
-    "certificate", "private_key", "mutual", "verify_name_on_connect"}}``; either part may be
-    absent. ``None`` (no file) means no authentication.
+    ``None`` (no file) means no authentication. ``role`` (``servo``, ``dynamics``, ``launcher``,
+    ``monitor``) picks the user; every session also gets the dictionary of all the run's users,
+    so that it accepts the run's other roles and nobody else.
     """
     if path is None:
         return None, None
-    p = Path(path)
+    from .credentials import load_credentials
+
+    creds = load_credentials(path, option)
+    if role is None:
+        raise OptionError("role", None, "a session opened with a credentials file needs its role")
+    auth = UserPassword(role, creds.password(role), creds.dictionary_file)
     try:
-        d = json.loads(p.read_text())
-    except (OSError, ValueError) as e:
-        raise OptionError("--auth-file", str(path), f"must be a readable JSON file ({e})") from None
-    if not isinstance(d, dict) or not set(d) <= {"usrpwd", "tls"}:
-        raise OptionError("--auth-file", str(path), "must be a JSON object with 'usrpwd' and/or 'tls'")
-    try:
-        auth = UserPassword(**d["usrpwd"]) if "usrpwd" in d else None
-        tls = TlsSettings(**d["tls"]) if "tls" in d else None
+        tls = TlsSettings(**creds.tls) if creds.tls is not None else None
     except TypeError as e:
-        raise OptionError("--auth-file", str(path), f"has unknown or missing fields ({e})") from None
+        raise OptionError(option, str(path), f"tls has unknown or missing fields ({e})") from None
     return auth, tls
 
 
-def secure_settings(path: str | os.PathLike | None, **fields) -> ZenohSettings:
-    """``ZenohSettings(**fields)`` with the authentication of ``security_from_file(path)`` applied first.
+def secure_settings(path: str | os.PathLike | None, role: str | None = None, namespace: str | None = None,
+                    **fields) -> ZenohSettings:
+    """``ZenohSettings(**fields)`` for ``role`` with the run's credentials ``path`` and access control applied.
 
-    With TLS, ``tcp/`` listen and connect endpoints become ``tls/`` (same host and port; the
-    mode's default listen endpoint too), so the launcher's loopback defaults work unchanged, and
-    ``tls/`` endpoints learnt from another process's ready line validate (they would not
-    against a ``ZenohSettings`` built before the TLS settings are known).
+    With a credentials file: the role's user/password and the dictionary of all the run's users
+    (``security_from_file``), and, when ``namespace`` is given, zenoh's access control for it
+    (``protocol.credentials.access_control``: the role-based deny rules). With TLS in the file,
+    ``tcp/`` listen and connect endpoints become ``tls/`` (same host and port; the mode's default
+    listen endpoint too), so the launcher's loopback defaults work unchanged, and ``tls/``
+    endpoints learnt from another process's ready line validate. ``path`` None: no authentication.
 
     Raises
     ------
     spm_model.OptionError
-        For an unreadable or malformed file, and for user/password authentication without a
-        ``dictionary_file`` on a session that listens: zenoh would then refuse every incoming
-        link, even with the right password.
+        For an unreadable, malformed or group/world-readable credentials file, or an unknown role.
     """
-    auth, tls = security_from_file(path)
+    auth, tls = security_from_file(path, role)
     if auth is None and tls is None:
         return ZenohSettings(**fields)
     listen = fields.get("listen")
@@ -655,21 +667,11 @@ def secure_settings(path: str | os.PathLike | None, **fields) -> ZenohSettings:
         return tuple(("tls/" + e[4:]) if tls is not None and isinstance(e, str) and e.startswith("tcp/") else e
                      for e in eps)
 
-    if auth is not None and auth.dictionary_file is None and listen:
-        raise OptionError("--auth-file", str(path), "usrpwd needs a dictionary_file on a session that listens "
-                                                       "(zenoh refuses every incoming link without one)")
+    acl = None
+    if namespace is not None:
+        from .credentials import access_control
+        from .keys import validate_namespace
+
+        acl = access_control(validate_namespace(namespace))
     return ZenohSettings(**{**fields, "auth": auth, "tls": tls, "listen": conv(listen),
-                            "connect": conv(fields.get("connect", ()))})
-
-
-def with_security(settings: ZenohSettings, path: str | os.PathLike | None) -> ZenohSettings:
-    """``settings`` with the authentication of ``security_from_file(path)`` (see ``secure_settings``).
-
-    ``settings`` must validate on its own, so its endpoints must be ``tcp/``; build with
-    ``secure_settings`` when they may already be ``tls/``.
-    """
-    if path is None:
-        return settings
-    fields = {f.name: getattr(settings, f.name) for f in dataclasses.fields(settings)
-              if f.name not in ("auth", "tls")}
-    return secure_settings(path, **fields)
+                            "connect": conv(fields.get("connect", ())), "access_control": acl})

@@ -47,7 +47,7 @@ from spm_model.argcheck import boolean, integer, one_of, real
 
 from . import options as run_limits
 from .clock import Clock
-from .active_dynamics import FALLBACK, INITIAL, NONE, ActiveDynamics
+from .active_dynamics import FALLBACK, INITIAL, NONE, STATUS_NAMES, ActiveDynamics
 from .compensation import MODES as COMPENSATION_MODES
 from .compensation import Compensator
 from .controllers import ENHANCED, Controller
@@ -269,6 +269,7 @@ class ServoLoop:
         self._prev_wake = None
         self._prev_sample = None
         self._stop_reason: str | None = None
+        self.stop_snapshot: dict | None = None  # the dynamics in use at a supervisor stop (seq, server id, age)
         self.k = 0
         self.prepare_ns = -1  # time ``drive.prepare`` took before the coming wake-up (-1: not called)
 
@@ -458,6 +459,8 @@ class ServoLoop:
                               drive.state, drive.fault_code, self.last_write_status,
                               (sample.sample_time_ns - active.state_sample_time_ns) * 1e-6, self.stats.deadline_misses,
                               drive.metres_per_count, active.data.G)
+                if v.new:
+                    self._note_stop_snapshot(sample.sample_time_ns)
                 if v.new and drive.state == DriveState.OPERATION_ENABLED:
                     # hand the drive a sane holding force first (the gravity load of the dynamics in use):
                     # its quick-stop loop starts from the last command, which may be the faulty one
@@ -523,6 +526,12 @@ class ServoLoop:
                         stats.first_observer_error = f"{type(e).__name__}: {e}"
 
     # ---------------------------------------------------------------- what the verdicts ask for
+    def _note_stop_snapshot(self, sample_time_ns: int) -> None:
+        """Which dynamics were in use when the supervisor stopped the platform (a forged model shows as such)."""
+        a = self.active
+        self.stop_snapshot = {"seq": a.seq if a.seq >= 0 else None, "server_id": a.server_id or None, "status": STATUS_NAMES.get(a.status, "none"),
+                              "age_ms": (sample_time_ns - a.state_sample_time_ns) * 1e-6}
+
     def _after_stop(self, t_s: float) -> None:
         """A stop was acted on: once the drive is disabled, end the run, or hand it to the re-arm policy."""
         if self.drive.state not in (DriveState.SWITCH_ON_DISABLED, DriveState.FAULT):

@@ -69,7 +69,8 @@ class ServoProcessConfig:
     stale_after_ms: float = 20.0
     fallback_after_ms: float = 250.0
     rt: dict = field(default_factory=dict)  # RtSettings fields
-    auth_file: str | None = None
+    auth_file: str | None = None  # the run's credentials file (protocol.credentials), role "servo"
+    no_auth: bool = False  # explicitly without credentials (loopback only still): tests and experiments
     allow_remote: bool = False
     run_id: int | None = None
     record_every: int = 1  # keep one tick in N in the per-tick record (soak runs)
@@ -84,7 +85,7 @@ class ServoProcessConfig:
         validate_namespace(self.namespace)
         for name in ("listen", "connect"):
             object.__setattr__(self, name, endpoints_list(name, getattr(self, name)))
-        for name in ("autostart", "allow_remote"):
+        for name in ("autostart", "allow_remote", "no_auth"):
             boolean(name, getattr(self, name))
         run_limits.check("--start-timeout", self.start_timeout_s, "start_timeout_s")
         run_limits.check("--stale-after", self.stale_after_ms, "stale_after_ms")
@@ -92,6 +93,15 @@ class ServoProcessConfig:
         self.rt_settings()
         if self.auth_file is not None and not isinstance(self.auth_file, str):
             raise OptionError("auth_file", self.auth_file, "must be a file name or null")
+        if self.auth_file is not None:  # its format and its owner-only modes, before anything starts
+            from protocol.credentials import load_credentials
+
+            load_credentials(self.auth_file, "auth_file")
+        if self.auth_file is None and not self.no_auth:
+            raise OptionError("auth_file", None, "the servo needs the run's credentials file (spm credentials DIR "
+                                                 "makes one; spm launch passes its own), or \"no_auth\": true")
+        if self.auth_file is not None and self.no_auth:
+            raise OptionError("no_auth", True, "contradicts auth_file: give one of them")
         if self.run_id is not None:
             integer("run_id", self.run_id, 0, 2 ** 64 - 1)
         run_limits.check("--record-every", self.record_every, "record_every")
@@ -123,8 +133,9 @@ class ServoProcessConfig:
         return json.dumps(d, indent=1)
 
     @classmethod
-    def from_json(cls, text: str, source: str | None = None) -> "ServoProcessConfig":
-        """``source``: the file's name, for the error messages."""
+    def from_json(cls, text: str, source: str | None = None, overrides: dict | None = None) -> "ServoProcessConfig":
+        """``source``: the file's name, for the error messages; ``overrides``: fields replacing the file's
+        (the command line's), applied before the configuration is validated."""
         try:
             d = json.loads(text)
         except ValueError as e:
@@ -139,6 +150,10 @@ class ServoProcessConfig:
         for k in ("listen", "connect"):
             if isinstance(d.get(k), list):
                 d[k] = tuple(d[k])
+        if overrides:
+            if "run" in overrides and isinstance(d.get("run"), dict):
+                overrides = {**overrides, "run": {**d["run"], **overrides["run"]}}
+            d.update(overrides)
         return cls(**d)
 
 
@@ -219,7 +234,8 @@ def build(cfg: ServoProcessConfig, run_dir: Path) -> ServoParts:
 
     setup = RunSetup(RunConfig.from_dict(cfg.run))
     rt = cfg.rt_settings()
-    settings = secure_settings(cfg.auth_file, listen=cfg.listen, connect=cfg.connect, allow_remote=cfg.allow_remote)
+    settings = secure_settings(cfg.auth_file, role="servo", namespace=cfg.namespace, listen=cfg.listen,
+                               connect=cfg.connect, allow_remote=cfg.allow_remote)
     parts = ServoParts(cfg=cfg, run_dir=run_dir, setup=setup, rt=rt, settings=settings, keys=Keys(cfg.namespace),
                        run_id=cfg.run_id or new_run_id(), drive=setup.drive(realtime=True, run_dir=run_dir),
                        clock=RealClock(spin_us=effective_spin_us(rt)))
@@ -337,7 +353,8 @@ def summarise(parts: ServoParts, loop: ServoLoop, link_counts: dict, control_cou
         "snapshots_used": st.snapshots_used,
         "fallbacks": st.fallbacks,
         "observer_errors": {"count": st.observer_errors, "first": st.first_observer_error or None},
-        "supervisor": loop.supervisor.verdict.describe() if loop.supervisor is not None else None,
+        "supervisor": None if loop.supervisor is None else {**loop.supervisor.verdict.describe(),
+                                                            "snapshot": loop.stop_snapshot},
         "rearms": None if loop.rearm is None else {"count": loop.rearm.count, "history": loop.rearm.history},
         "period_us": _pct(cols["dt_us"][1:]),
         "wake_latency_us": _pct(cols["wake_late_us"]),
@@ -367,6 +384,10 @@ def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentP
                    help="the drive factory (overrides the configuration's run.drive; default simulated)")
     p.add_argument("--autostart", action="store_true",
                    help="start when the dynamics server is alive instead of waiting for a launcher's start")
+    p.add_argument("--auth-file", default=None, help="the run's credentials file (spm credentials DIR makes one; "
+                                                     "overrides the configuration's auth_file)")
+    p.add_argument("--no-auth", action="store_true", help="run without credentials (still loopback only): any "
+                                                          "local process could then join")
     return p
 
 
@@ -384,7 +405,6 @@ def load_config(a) -> tuple[ServoProcessConfig, Path]:
         text = cfg_path.read_text()
     except (OSError, UnicodeDecodeError) as e:
         raise OptionError("--config", str(cfg_path), f"must be a readable text file ({e})") from None
-    cfg = ServoProcessConfig.from_json(text, source=str(cfg_path))
     changes = {}
     if a.connect:
         changes["connect"] = tuple(a.connect)
@@ -393,8 +413,14 @@ def load_config(a) -> tuple[ServoProcessConfig, Path]:
     if a.autostart:
         changes["autostart"] = True
     if a.drive is not None:
-        changes["run"] = {**cfg.run, "drive": a.drive}
-    return (dataclasses.replace(cfg, **changes) if changes else cfg), run_dir
+        changes["run"] = {"drive": a.drive}
+    if a.auth_file is not None and a.no_auth:
+        raise OptionError("--no-auth", True, "contradicts --auth-file: give one of them")
+    if a.auth_file is not None:
+        changes.update(auth_file=a.auth_file, no_auth=False)
+    if a.no_auth:
+        changes.update(auth_file=None, no_auth=True)
+    return ServoProcessConfig.from_json(text, source=str(cfg_path), overrides=changes), run_dir
 
 
 def main(argv=None, args=None) -> int:
@@ -429,7 +455,7 @@ def run(parts: ServoParts) -> int:
     run_dir.mkdir(parents=True, exist_ok=True)
     with contextlib.ExitStack() as stack:
         session = _isolate_loop_cpu(stack, open_session, parts.settings)
-        link = stack.enter_context(ZenohLink(session, keys, parts.run_id))
+        link = stack.enter_context(ZenohLink(session, keys, parts.run_id, model=parts.setup.model))
         inbox = ControlInbox(stack.enter_context(session.declare_subscriber(keys.control,
                                                                             zenoh.handlers.FifoChannel(16))),
                              parts.run_id)

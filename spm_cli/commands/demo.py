@@ -57,7 +57,9 @@ class Demo:
         if i > 1:
             print(f"(run {i}: the runs before it were stopped after stalls of this machine, see above)")
         print(launch_table(summary))
-        return 0 if self._clean_exit(summary) else 1
+        from experiments.launch import exit_code
+
+        return exit_code(summary)  # experiments.launch.EXIT_*: a supervisor stop is 3, documented
 
     @staticmethod
     def _clean_exit(summary: dict) -> bool:

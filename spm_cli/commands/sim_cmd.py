@@ -15,6 +15,14 @@ def stall_text(st: dict) -> str:
     return f"{st['stop_after_ms']:.0f} ms after a {st['ms']:.0f} ms stall of this machine"
 
 
+def snap_text(snap: dict) -> str:
+    """``snapshot seq N of server X, A ms old (status)``, for a supervisor stop's ``snapshot`` entry."""
+    if snap.get("seq") is None or snap.get("status") in ("none", "fallback"):
+        return f"{snap.get('status', 'none')} dynamics (no server snapshot)"
+    return (f"snapshot seq {snap['seq']} of server {snap.get('server_id') or '?'}, {snap['age_ms']:.2f} ms old "
+            f"({snap['status']})")
+
+
 def summary_table(s: dict) -> str:
     """Human-readable summary of a run."""
     lines = [f"controller {s['controller']}, trajectory {s.get('trajectory')}, disturbance {s.get('disturbance')}, "
@@ -42,6 +50,9 @@ def summary_table(s: dict) -> str:
             what += f" (leg {sup['leg']}, {name} {sup['value']:.6g}{unit})"
         lines.append(f"STOPPED by the supervisor at t = {s['supervisor_stop_s']:.3f} s: {what} "
                      f"(figures above cover the run until then)")
+        snap = sup.get("snapshot")
+        if snap:  # the model the commanded forces came from: a forged or broken one shows as such
+            lines.append(f"  dynamics in use: {snap_text(snap)}")
         st = s.get("supervisor_stop_after_stall")
         if st:
             from experiments.metrics import STOP_AFTER_STALL_S

@@ -30,8 +30,18 @@ def launch_table(s: dict) -> str:
     if a and a.get("x_mm") is not None:
         lines.append(f"rms error away from stalls ({100 * a['fraction_of_ticks']:.0f}% of ticks not within "
                      f"{a['after_ms']:g} ms after one): x {a['x_mm']:.3f} y {a['y_mm']:.3f} z {a['z_mm']:.3f} mm")
-    lines.append(f"exit codes {s['exit_codes']}, left running: {s.get('left_running') or 'nothing'}; run directory "
-                 f"{s['run_dir']}")
+    sn = s.get("snapshots") or {}
+    if sn:
+        lines.append(f"snapshots: published {sn.get('published')}, used {sn.get('used')}, rejected "
+                     f"{sn.get('rejected') or 'none'}")
+    early = s.get("ended_early")
+    if early:
+        lines.append("ENDED EARLY: " + "; ".join(f"{p}: {why}" for p, why in early["processes"].items()))
+    rej = {p: {k: v for k, v in (r or {}).items() if v} for p, r in (s.get("run_control_rejected") or {}).items()}
+    if any(rej.values()):
+        lines.append("run-control messages refused: " + "; ".join(f"{p} {r}" for p, r in rej.items() if r))
+    lines.append(f"exit code {s.get('exit_code')} (processes {s['exit_codes']}), left running: "
+                 f"{s.get('left_running') or 'nothing'}; run directory {s['run_dir']}")
     return "\n".join(lines)
 
 
@@ -54,8 +64,8 @@ def add_launch_options(p) -> None:
                    help="spin before each 1 ms deadline, sleep before that (default: the whole period; 300 with "
                         "--rt, where a whole-period spin would be throttled by the kernel)")
     p.add_argument("--namespace", default=None, help="zenoh key namespace (default: a fresh one per run)")
-    p.add_argument("--auth-file", default=None, help="JSON security settings (zenoh user/password, TLS) for "
-                                                     "multi-host use")
+    p.add_argument("--auth-file", default=None, help="a credentials file of your own (spm credentials DIR; e.g. "
+                                                     "with TLS for two hosts); default: fresh ones for each run")
     p.add_argument("--no-plots", action="store_true", help="do not write plots into the run directory")
 
 
@@ -97,11 +107,7 @@ class Launch:
             emit_json(summary)
         else:
             print(launch_table(summary))
-        ok = summary.get("exit_codes", {}).get("servo") == 0 and summary.get("exit_codes", {}).get(
-            "dynamics_server") == 0 and not summary.get("left_running")
-        if summary.get("interrupted_by"):
-            return 130 if ok else 1  # stopped cleanly on the user's signal
-        return 0 if ok else 1
+        return summary.get("exit_code", 1)  # experiments.launch.EXIT_*: documented in docs/experiments.md
 
 
 class Servo:
@@ -134,7 +140,57 @@ class DynamicsServer:
         return main(args=args)
 
 
-COMMANDS = [Launch(), Servo(), DynamicsServer()]
+class Credentials:
+    name = "credentials"
+    help = "write fresh credentials (every role's password, owner-only files) for hand-started or two-host runs"
+
+    def add_arguments(self, p):
+        p.add_argument("directory", help="where to write credentials.json and users.txt (created, mode 0700)")
+        p.add_argument("--tls-ca", default=None, help="TLS: the root CA certificate (PEM) both hosts trust")
+        p.add_argument("--tls-cert", default=None, help="TLS: this node's certificate (PEM)")
+        p.add_argument("--tls-key", default=None, help="TLS: this node's private key (PEM)")
+        p.add_argument("--force", action="store_true", help="replace credentials already in DIRECTORY")
+        add_json(p)
+
+    def run(self, args):
+        from pathlib import Path
+
+        from protocol.credentials import FILE_NAME, check_private, create_credentials
+        from protocol.zenoh_config import TlsSettings
+        from spm_model import OptionError
+
+        from ..main import emit_json
+
+        d = Path(args.directory)
+        if d.exists() and not d.is_dir():
+            raise OptionError("directory", args.directory, "must be a directory (or not exist yet)")
+        if (d / FILE_NAME).exists() and not args.force:
+            raise OptionError("directory", args.directory, f"already holds {FILE_NAME}: give --force to replace "
+                                                           "them (every process of a run must then get the new file)")
+        tls = None
+        given = {"--tls-ca": args.tls_ca, "--tls-cert": args.tls_cert, "--tls-key": args.tls_key}
+        if any(v is not None for v in given.values()):
+            missing = [k for k, v in given.items() if v is None]
+            if missing:
+                raise OptionError(missing[0], None, "TLS needs all of --tls-ca, --tls-cert and --tls-key")
+            for k, v in given.items():
+                if not Path(v).is_file():
+                    raise OptionError(k, v, "must be an existing PEM file")
+            check_private("--tls-key", Path(args.tls_key))  # readable by its owner only, like the passwords
+            t = TlsSettings(str(Path(args.tls_ca).resolve()), str(Path(args.tls_cert).resolve()),
+                            str(Path(args.tls_key).resolve()))
+            tls = {"root_ca_certificate": t.root_ca_certificate, "certificate": t.certificate,
+                   "private_key": t.private_key, "mutual": t.mutual, "verify_name_on_connect": t.verify_name_on_connect}
+        path = create_credentials(d, tls=tls)
+        if args.json:
+            emit_json({"credentials": str(path), "tls": tls is not None})
+        else:
+            print(f"credentials for the roles servo, dynamics, launcher, monitor: {path} (mode 0600; give it to "
+                  "every process of the run with --auth-file)")
+        return 0
+
+
+COMMANDS = [Launch(), Servo(), DynamicsServer(), Credentials()]
 
 
 class Monitor:
@@ -145,7 +201,9 @@ class Monitor:
         p.add_argument("--run-dir", default=None, help="the run directory of a running spm launch")
         p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT", help="zenoh endpoint(s)")
         p.add_argument("--namespace", default=None, help="key namespace (with --connect)")
-        p.add_argument("--auth-file", default=None, help="JSON security settings of an authenticated system")
+        p.add_argument("--auth-file", default=None, help="the run's credentials file (default with --run-dir: the "
+                                                          "run's own, from launch.json); the monitor's role publishes "
+                                                          "nothing")
         p.add_argument("--duration", type=_number("--duration", 0, 86400, "s", lo_open=True), default=None,
                        help="stop after this many seconds (default: until Ctrl-C)")
         add_json(p)
@@ -168,12 +226,13 @@ class Monitor:
                     raise
                 raise OptionError("--run-dir", args.run_dir, f"launch.json: {e}") from None
             if args.auth_file is None:
-                args.auth_file = info["options"].get("auth_file")
+                args.auth_file = info.get("credentials") or info["options"].get("auth_file")
         elif args.connect and args.namespace is not None:
             eps, ns = args.connect, validate_namespace(args.namespace)
         else:
             raise OptionError("--run-dir", None, "give --run-dir, or --connect with --namespace")
-        secure_settings(args.auth_file, listen=(), connect=tuple(eps))  # endpoints and security, before connecting
+        # endpoints and credentials checked before connecting
+        secure_settings(args.auth_file, role="monitor", namespace=ns, listen=(), connect=tuple(eps))
         res = monitor(eps, ns, args.duration, args.json, auth_file=args.auth_file)
         if args.json:
             emit_json(res)

@@ -69,11 +69,16 @@ class Proc:
 
 
 def server(namespace: str, *extra: str) -> Proc:
-    return Proc([sys.executable, "-m", "dynamics_server", "--namespace", namespace, *extra])
+    """A dynamics server; without ``--auth-file`` in ``extra``, explicitly without credentials (``--no-auth``)."""
+    auth = [] if "--auth-file" in extra else ["--no-auth"]
+    return Proc([sys.executable, "-m", "dynamics_server", "--namespace", namespace, *auth, *extra])
 
 
 def servo(run_dir: Path, namespace: str, connect: list, duration_s: float, **cfg) -> Proc:
+    """A servo (autostart unless told); without ``auth_file`` in ``cfg``, explicitly without credentials."""
     run_dir.mkdir(parents=True, exist_ok=True)
+    if cfg.get("auth_file") is None:
+        cfg["no_auth"] = True
     run = dataclasses.asdict(RunConfig(duration_s=duration_s, **cfg.pop("run", {})))
     c = ServoProcessConfig(run=run, namespace=namespace, **{"autostart": True, **cfg})
     (run_dir / "servo_config.json").write_text(c.to_json())
@@ -83,16 +88,18 @@ def servo(run_dir: Path, namespace: str, connect: list, duration_s: float, **cfg
     return Proc(argv)
 
 
-def send_control(endpoints, namespace: str, run_id: int, command: str, reason: str = "test") -> None:
-    """Publish a ``RunControl`` to a running system from a session of the test's own."""
+def send_control(endpoints, namespace: str, run_id: int, command: str, reason: str = "test",
+                 auth_file=None, role: str = "launcher") -> None:
+    """Publish a ``RunControl`` to a running system from a session of the test's own (``role``'s credentials)."""
     import zenoh
 
     from protocol.codec import encode
     from protocol.keys import Keys
     from protocol.messages import RunControl
-    from protocol.zenoh_config import ZenohSettings, open_session
+    from protocol.zenoh_config import open_session, secure_settings
 
-    s = open_session(ZenohSettings(listen=(), connect=tuple(endpoints)))
+    s = open_session(secure_settings(auth_file, role=role if auth_file else None, listen=(), connect=tuple(endpoints),
+                                     require_connect=True, connect_timeout_ms=20_000))
     try:
         pub = s.declare_publisher(Keys(namespace).control, congestion_control=zenoh.CongestionControl.BLOCK)
         time.sleep(0.3)

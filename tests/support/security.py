@@ -127,28 +127,31 @@ def env_with(**extra) -> dict:
 
 
 def server_argv(namespace: str, run_dir: Path, *, auth_file=None, listen=(), allow_remote=False,
-                server_id="dynamics-server") -> list[str]:
+                server_id="dynamics-server", run_id=None) -> list[str]:
+    """A dynamics server's command line; without ``auth_file``, explicitly without credentials (``--no-auth``)."""
     argv = [PY, "-m", "dynamics_server", "--namespace", namespace, "--run-dir", str(run_dir),
             "--server-id", server_id]
     for ep in listen:
         argv += ["--listen", ep]
-    if auth_file:
-        argv += ["--auth-file", str(auth_file)]
+    argv += ["--auth-file", str(auth_file)] if auth_file else ["--no-auth"]
+    if run_id is not None:
+        argv += ["--run-id", str(run_id)]
     if allow_remote:
         argv += ["--allow-remote"]
     return argv
 
 
 def write_servo_config(run_dir: Path, namespace: str, connect, *, duration_s: float, auth_file=None,
-                       allow_remote=False) -> Path:
+                       allow_remote=False, run_id=None) -> Path:
+    """The servo's configuration (autostart); without ``auth_file``, explicitly without credentials."""
     from servo_loop.process import CONFIG_NAME, ServoProcessConfig
     from servo_loop.run_setup import RunConfig
 
     run_dir.mkdir(parents=True, exist_ok=True)
     cfg = ServoProcessConfig(run=dataclasses.asdict(RunConfig(duration_s=duration_s)), autostart=True,
                              namespace=namespace, connect=tuple(connect),
-                             auth_file=None if auth_file is None else str(auth_file), allow_remote=allow_remote,
-                             start_timeout_s=60.0)
+                             auth_file=None if auth_file is None else str(auth_file), no_auth=auth_file is None,
+                             allow_remote=allow_remote, start_timeout_s=60.0, run_id=run_id)
     (run_dir / CONFIG_NAME).write_text(cfg.to_json() + "\n")
     return run_dir
 
@@ -222,25 +225,23 @@ def is_loopback_ip(ip: str) -> bool:
 # --------------------------------------------------------------------------------------------- credentials
 
 
-def write_auth_file(d: Path, *, user: str, password: str, users: dict[str, str] | None = None, tls=None,
-                    name: str = "auth.json") -> Path:
-    """The one security file: usrpwd (with a dictionary of ``users``) and optionally TLS."""
-    from protocol.zenoh_config import write_usrpwd_dictionary
+def make_credentials(d: Path, tls=None) -> Path:
+    """A run's credentials (``protocol.credentials``) in ``d``, with ``tls`` (a ``TlsSettings``) if given."""
+    from protocol.credentials import create_credentials
 
-    d.mkdir(parents=True, exist_ok=True)
-    spec = {}
-    if users is not None:
-        dict_file = write_usrpwd_dictionary(d / f"{name}.users.txt", users)
-        spec["usrpwd"] = {"user": user, "password": password, "dictionary_file": str(dict_file)}
+    spec = None
     if tls is not None:
-        spec["tls"] = {"root_ca_certificate": tls.root_ca_certificate, "certificate": tls.certificate,
-                       "private_key": tls.private_key, "mutual": tls.mutual,
-                       "verify_name_on_connect": tls.verify_name_on_connect}
-    p = d / name
-    fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as f:
-        json.dump(spec, f)
-    return p
+        spec = {"root_ca_certificate": tls.root_ca_certificate, "certificate": tls.certificate,
+                "private_key": tls.private_key, "mutual": tls.mutual,
+                "verify_name_on_connect": tls.verify_name_on_connect}
+    return create_credentials(d, tls=spec)
+
+
+def role_settings(creds: Path, role: str, endpoints, namespace: str | None = None, **fields):
+    """A client session's settings for ``role`` of the run whose credentials are ``creds`` (a leaked file)."""
+    from protocol.zenoh_config import secure_settings
+
+    return secure_settings(creds, role=role, namespace=namespace, listen=(), connect=tuple(endpoints), **fields)
 
 
 def _openssl(*args, cwd):

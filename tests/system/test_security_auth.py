@@ -1,22 +1,25 @@
-"""Optional authentication for multi-host use (issue: security), with the real processes.
+"""Authenticated sessions by default (issue 12 §1), with the real processes.
 
-One JSON file (``--auth-file`` / ``ServoProcessConfig.auth_file``) configures zenoh
-user/password authentication (a dictionary file lists the legitimate users) and/or mutual
-TLS. For each kind, a dynamics server and a servo (autostart) run with it and the run works;
+One credentials file per run (``protocol.credentials``: a password for each role, the zenoh
+user/password dictionary, optionally TLS; ``--auth-file`` / ``ServoProcessConfig.auth_file``)
+is given to every process; ``spm launch`` makes a fresh one for each run. For user/password
+and for TLS, a dynamics server and a servo started by hand run with it and the run works;
 meanwhile intruder sessions with wrong credentials (wrong password, unknown user, none; for
 TLS: a certificate of another CA, no client certificate, plain TCP) connect to both
 processes' endpoints and publish well-formed snapshots for the servo's namespace and run id
-(seqs ``INTRUDER_OFFSET`` above the first legitimate one: the server never gets there in a
-short run, and the servo's gate would take them) and well-formed servo states for the server
-(seqs far above the servo's, which the server would echo as ``state_seq``). None of them ever
-gets a peer, and the servo's record holds no snapshot seq and no state seq of theirs.
+(seqs ``INTRUDER_OFFSET`` above the first legitimate one) and well-formed servo states for
+the server (seqs far above the servo's, which the server would echo as ``state_seq``). None of
+them ever gets a peer, and the servo's record holds no snapshot seq and no state seq of theirs.
 
-The check is shown to be able to fail: an "insider" with valid credentials, linked the same
-way, injects (every 50 ms) a copy of the server's newest snapshot with a seq a little ahead and
-a marked ``state_seq``, and those do appear in the servo's record. What the servo used is the
-server's own snapshots and the insider's, nothing else.
+The check is shown to be able to fail: an "insider" with the run's dynamics credentials (a
+leaked file), linked the same way, injects (every 50 ms) a copy of the server's newest snapshot
+with a seq a little ahead, marked by its compute time, and those are used by the servo (they
+are the server's own physics, so the plausibility gate takes them too; ``test_attacks`` has
+the forgeries it does not). What the servo used is the server's own snapshots and the
+insider's, nothing else.
 
-The launcher is run with the same files too: its own control session needs the credentials.
+The launcher is run with such files too (and with its own per-run ones, the default): its
+control session authenticates as well.
 """
 
 from __future__ import annotations
@@ -24,27 +27,29 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import json
+import os
 import secrets
 import signal
 import shutil
+import stat
 import time
 
 import numpy as np
 import pytest
 
 from protocol.codec import decode_snapshot, encode
+from protocol.credentials import ROLES, access_control, create_credentials, load_credentials, role_keys
 from protocol.gate import REJECTION_REASONS, SnapshotGate
 from protocol.keys import Keys
 from protocol.zenoh_config import (TlsSettings, UserPassword, ZenohSettings, build_config, effective_config,
-                                   listening_endpoints,
-                                   open_session, parse_endpoint, policy_violations, secure_settings,
-                                   security_from_file, with_security)
+                                   listening_endpoints, open_session, parse_endpoint, policy_violations,
+                                   secure_settings, security_from_file)
 from servo_loop.record import load_record
 from spm_model import OptionError
 from tests.support.processes import retry_spoiled_in
-from tests.support.security import (PY, Procs, Publisher, env_with, forged_snapshot, forged_state, make_pki,
-                              read_config_log, server_argv, servo_argv, write_auth_file,
-                              write_servo_config)
+from tests.support.security import (PY, Procs, Publisher, env_with, forged_snapshot, forged_state, make_credentials,
+                                    make_pki, read_config_log, role_settings, server_argv, servo_argv,
+                                    write_servo_config)
 
 pytestmark = pytest.mark.slow
 
@@ -52,8 +57,6 @@ RUN_S = 5.0
 needs_openssl = pytest.mark.skipif(shutil.which("openssl") is None,
                                    reason="needs the openssl CLI to generate test certificates (the cryptography "
                                           "package is not installed either)")
-
-USERS = {"dynamics": "dyn-k7Qp2", "servo": "servo-x9Lm4", "insider": "in-z3Rt8"}
 
 
 @pytest.fixture(scope="module")
@@ -67,46 +70,87 @@ def pki(tmp_path_factory):
 # --------------------------------------------------------------------------------------------- the settings
 
 
-def test_secure_settings_from_one_file(tmp_path):
-    f = write_auth_file(tmp_path, user="servo", password=USERS["servo"], users=USERS)
-    auth, tls = security_from_file(f)
-    assert auth.user == "servo" and auth.dictionary_file and tls is None
-    s = secure_settings(f, connect=("tcp/127.0.0.1:7447",))
-    assert s.auth == auth and s.listen == ("tcp/127.0.0.1:0",) and s.connect == ("tcp/127.0.0.1:7447",)
+def test_credentials_are_fresh_private_and_checked(tmp_path):
+    a, b = create_credentials(tmp_path / "a"), create_credentials(tmp_path / "b")
+    ca, cb = load_credentials(a), load_credentials(b)
+    assert sorted(ca.users) == sorted(ROLES) and len(set(ca.users.values())) == len(ROLES)
+    assert not set(ca.users.values()) & set(cb.users.values())  # every run its own passwords
+    assert stat.S_IMODE(os.stat(tmp_path / "a").st_mode) == 0o700
+    for f in (a, ca.dictionary_file):
+        assert stat.S_IMODE(os.stat(f).st_mode) == 0o600
+    assert repr(ca).count(ca.users["servo"]) == 0  # no password in a log line
+    with pytest.raises(OptionError, match="role"):
+        ca.password("mallory")
+    os.chmod(a, 0o644)  # readable by others: refused, naming the mode
+    with pytest.raises(OptionError, match="0644"):
+        load_credentials(a)
+    os.chmod(a, 0o600)
+    os.chmod(ca.dictionary_file, 0o640)
+    with pytest.raises(OptionError, match="0640"):
+        load_credentials(a)
+    os.chmod(ca.dictionary_file, 0o600)
+    doc = json.loads(a.read_text())
+    for bad in ({**doc, "kind": "other"}, {**doc, "version": 2}, {**doc, "extra": 1},
+                {**doc, "users": {k: v for k, v in doc["users"].items() if k != "monitor"}},
+                {**doc, "users": {**doc["users"], "servo": "a:b"}}, {**doc, "dictionary_file": "missing.txt"},
+                {**doc, "tls": "yes"}, [], "not json"):
+        bad_path = tmp_path / "a" / "bad.json"
+        fd = os.open(bad_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(bad if isinstance(bad, str) else json.dumps(bad))
+        with pytest.raises(OptionError, match="--auth-file"):
+            load_credentials(bad_path)
+    with pytest.raises(OptionError, match="--auth-file"):
+        load_credentials(tmp_path / "none.json")
+
+
+def test_secure_settings_for_a_role(tmp_path):
+    f = create_credentials(tmp_path)
+    creds = load_credentials(f)
+    auth, tls = security_from_file(f, "servo")
+    assert auth == UserPassword("servo", creds.users["servo"], creds.dictionary_file) and tls is None
+    s = secure_settings(f, role="dynamics", namespace="spm/x", connect=("tcp/127.0.0.1:7447",))
+    assert s.auth.user == "dynamics" and s.listen == ("tcp/127.0.0.1:0",) and s.connect == ("tcp/127.0.0.1:7447",)
+    assert s.access_control == access_control("spm/x")
+    eff = effective_config(build_config(s))
+    assert eff["access_control/enabled"] is True and eff["access_control/default_permission"] == "allow"
+    assert eff["transport/auth/usrpwd/password"] == "<hidden>"
     assert secure_settings(None) == ZenohSettings()
-    assert with_security(ZenohSettings(auth=auth), None).auth == auth  # no file: left as it was
-    # usrpwd without a dictionary on a listening session would refuse every peer: an error up front
-    no_dict = tmp_path / "nodict.json"
-    no_dict.write_text(json.dumps({"usrpwd": {"user": "servo", "password": "pw"}}))
-    with pytest.raises(OptionError):
-        secure_settings(no_dict)
-    assert secure_settings(no_dict, listen=()).auth.dictionary_file is None  # a pure client may do without
-    for bad in ('{"usrpwd": {"user": "u"}}', '{"tls": {}}', '{"other": 1}', "[]", "not json"):
-        (tmp_path / "bad.json").write_text(bad)
-        with pytest.raises(OptionError):
-            secure_settings(tmp_path / "bad.json")
+    with pytest.raises(OptionError, match="role"):
+        secure_settings(f)  # a credentials file without a role
+    with pytest.raises(OptionError, match="access_control"):
+        ZenohSettings(access_control=access_control("spm/x"))  # rules on users, without authentication
+    # every role publishes on its own keys only; each is denied every other role's (and the monitor all)
+    keys = role_keys("spm/x")
+    rules = {r["id"]: r for r in access_control("spm/x")["rules"]}
+    for role in ROLES:
+        denied = set(rules[f"deny-{role}"]["key_exprs"])
+        assert not denied & set(keys[role])
+        assert all(k in denied for r, ks in keys.items() if r != role for k in ks) or denied == {"spm/x/**"}
+    assert rules["deny-monitor"]["key_exprs"] == ["spm/x/**"]
 
 
 @needs_openssl
 def test_tls_turns_every_tcp_endpoint_into_tls(tmp_path, pki):
-    f = write_auth_file(tmp_path, user="servo", password="x", tls=pki["good"])
-    s = secure_settings(f, connect=("tcp/127.0.0.1:7447", "tls/127.0.0.1:7448"))
+    f = make_credentials(tmp_path, tls=pki["good"])
+    s = secure_settings(f, role="servo", connect=("tcp/127.0.0.1:7447", "tls/127.0.0.1:7448"))
     assert s.listen == ("tls/127.0.0.1:0",) and s.connect == ("tls/127.0.0.1:7447", "tls/127.0.0.1:7448")
-    assert s.auth is None and s.tls == pki["good"]
-    assert effective_config(build_config(secure_settings(f)))["transport/link/protocols"] == ["tls", "quic"]
-    assert with_security(ZenohSettings(listen=(), connect=("tcp/127.0.0.1:7447",)), f).connect == \
-        ("tls/127.0.0.1:7447",)
+    assert s.auth.user == "servo" and s.tls == pki["good"]  # user/password over TLS
+    assert effective_config(build_config(secure_settings(f, role="servo")))["transport/link/protocols"] == \
+        ["tls", "quic"]
 
 
 # --------------------------------------------------------------------------------------------- real processes
 
 
-#: Offsets above the first legitimate seq and state seq the insider sees: neither the server nor the
+#: Offset above the first legitimate seq and state seq the insider sees: neither the server nor the
 #: servo gets there in a short run (one seq per cycle), whatever their seqs start from. Intruders'
 #: snapshot seqs and servo-state seqs start INTRUDER_OFFSET above (the server would echo a state's seq
-#: as its snapshot's state_seq); the insider marks its injections' state_seq INSIDER_OFFSET above.
+#: as its snapshot's state_seq).
 INTRUDER_OFFSET = 10**12
-INSIDER_OFFSET = 3 * 10**12
+#: The insider marks its injections by their compute time (us; the record's ``snap_compute_us``): its
+#: copies keep the server's state_seq, which the servo's gate checks against the states it sent.
+INSIDER_COMPUTE_US = 4321.0
 PERIOD_S = 0.02  # each intruder publishes a snapshot and a servo state this often (light on a 2-core machine)
 INJECT_EVERY_S = 0.05  # the insider injects one snapshot this often
 SEQ_LEAD = 5  # its seq's lead over the server's newest (so the gate takes it; the server's next few are replays)
@@ -130,7 +174,8 @@ def _open_all(settings: list) -> list:
 
 
 def _run_attacked(tmp, auth_file, intruder_settings: dict, insider_settings) -> dict:
-    """Server + servo with ``auth_file``; intruders and an insider against both. Returns the evidence."""
+    """Server + servo started by hand with the credentials ``auth_file``; intruders and an insider against
+    both. Returns the evidence."""
     import zenoh
 
     ns = f"spmsec/auth{secrets.token_hex(6)}"
@@ -152,6 +197,7 @@ def _run_attacked(tmp, auth_file, intruder_settings: dict, insider_settings) -> 
         t_ready = time.monotonic()
         run_id, v_eps = ready["run_id"], ready["endpoints"]
         ev["pids"] = {server.pid, servo.pid}
+        ev["server_pid"], ev["servo_pid"] = server.pid, servo.pid
         both = tuple(s_eps + v_eps)
         # the insider fully linked to both before going on, however loaded the machine
         opened = _open_all([make(both) for make in intruder_settings.values()]
@@ -176,7 +222,7 @@ def _run_attacked(tmp, auth_file, intruder_settings: dict, insider_settings) -> 
                 bad, keys.snapshot, lambda k, b=snap_seq0 + b, n=name: forged_snapshot(run_id, b + k, n), PERIOD_S)))
             pubs.append((f"{name} states", Publisher(
                 bad, keys.servo_state, lambda k, b=state_seq0 + b: forged_state(run_id, b + k), PERIOD_S)))
-        # the insider: every INJECT_EVERY_S the server's newest snapshot again, seq + SEQ_LEAD, state_seq marked
+        # the insider: every INJECT_EVERY_S the server's newest snapshot again, seq + SEQ_LEAD, compute time marked
         last = [0.0]
 
         def inject(k):
@@ -184,10 +230,10 @@ def _run_attacked(tmp, auth_file, intruder_settings: dict, insider_settings) -> 
             if smp is None or time.monotonic() - last[0] < INJECT_EVERY_S:
                 return None
             snap = decode_snapshot(smp.payload.to_bytes())
-            if snap.state_seq - first.state_seq >= INTRUDER_OFFSET:  # its own (a session hears its own puts)
+            if snap.server_id == "insider":  # its own (a session hears its own puts)
                 return None
             snap.seq += SEQ_LEAD
-            snap.state_seq += INSIDER_OFFSET
+            snap.compute_start_ns = snap.compute_end_ns - int(INSIDER_COMPUTE_US * 1000)
             snap.server_id = "insider"
             last[0] = time.monotonic()
             ev["insider_injected"] += 1
@@ -251,11 +297,10 @@ def _check(ev, expect_auth: str):
     assert used.size == servo["snapshots_used"] > 0 and servo["link"]["accepted"] >= used.size
     # no snapshot of an intruder, and no snapshot the server computed from an intruder's servo state
     assert used.max() < INTRUDER_OFFSET, "an intruder's snapshot was used"
-    assert not np.any((state_seqs >= INTRUDER_OFFSET) & (state_seqs < INSIDER_OFFSET)), \
-        "the server served an intruder's servo state"
-    assert server["states_seen"] > 0 and server["decode_errors"] == 0
+    assert not np.any(state_seqs >= INTRUDER_OFFSET), "the server served an intruder's servo state"
+    assert server["states_seen"] > 0 and server["decode_errors"] == 0 and server["foreign_states"] == 0
     # what the servo used is the server's own snapshots (its seq range) and the insider's marked ones
-    insider = state_seqs >= INSIDER_OFFSET
+    insider = np.abs(cols["snap_compute_us"][new] - INSIDER_COMPUTE_US) < 1e-3
     assert (~insider).sum() > 0 and np.all(np.diff(used) > 0)
     assert used.min() >= -1000 and used.max() < server["published"] + server["publish_errors"] + SEQ_LEAD
     assert (~insider).sum() <= server["published"]
@@ -266,47 +311,49 @@ def _check(ev, expect_auth: str):
     # nothing else was offered: no rejection but the server's snapshots the injections overtook
     assert {k: servo["link"].get(k) for k in REJECTION_REASONS if k != "replayed" and servo["link"].get(k)} == {}, \
         servo["link"]
-    # the sessions of both processes were opened with the authentication, loopback only
+    # the sessions of both processes were opened with the authentication (each its role), loopback only
     assert len(ev["sessions"]) == 2 and {e["pid"] for e in ev["sessions"]} == ev["pids"]
+    role_of = {ev["server_pid"]: "dynamics", ev["servo_pid"]: "servo"}
     for e in ev["sessions"]:
         assert policy_violations(e) == [] and e["scouting/multicast/enabled"] is False
-        if expect_auth == "usrpwd":
-            assert e["transport/auth/usrpwd/user"] == "spm" and e["transport/auth/usrpwd/password"] == "<hidden>"
-            assert e["transport/auth/usrpwd/dictionary_file"]
-        else:
+        assert e["transport/auth/usrpwd/user"] == role_of[e["pid"]] and e["transport/auth/usrpwd/password"] == \
+            "<hidden>" and e["transport/auth/usrpwd/dictionary_file"]
+        assert e["access_control/enabled"] is True
+        if expect_auth == "tls":
             assert e["transport/link/protocols"] == ["tls", "quic"] and e["transport/link/tls/enable_mtls"] is True
             assert all(parse_endpoint(x)[0] == "tls" for x in e["locators"] + e["connect/endpoints"])
 
 
 def test_usrpwd_run_works_and_wrong_credentials_cannot_connect_or_inject(tmp_path):
-    users = {"spm": "spm-" + secrets.token_hex(8), "insider": "in-" + secrets.token_hex(8)}
-    auth = write_auth_file(tmp_path / "sec", user="spm", password=users["spm"], users=users)
+    auth = make_credentials(tmp_path / "sec")
+    users = load_credentials(auth).users
 
     def intruder(auth_):
         return lambda eps: ZenohSettings(listen=(), connect=eps, auth=auth_, connect_timeout_ms=300)
 
-    intruders = {"wrong-password": intruder(UserPassword("spm", "not-" + users["spm"])),
-                 "unknown-user": intruder(UserPassword("mallory", users["spm"])),
+    intruders = {"wrong-password": intruder(UserPassword("servo", "not-" + users["servo"])),
+                 "unknown-user": intruder(UserPassword("mallory", users["servo"])),
                  "no-credentials": intruder(None)}
-    ev = _run_attacked_unspoiled(tmp_path, auth, intruders, intruder(UserPassword("insider", users["insider"])))
+    ev = _run_attacked_unspoiled(tmp_path, auth, intruders, lambda eps: role_settings(auth, "dynamics", eps))
     _check(ev, "usrpwd")
 
 
 @needs_openssl
 def test_tls_run_works_and_wrong_certificates_cannot_connect_or_inject(tmp_path, pki):
-    auth = write_auth_file(tmp_path / "sec", user="unused", password="unused", tls=pki["good"])
+    auth = make_credentials(tmp_path / "sec", tls=pki["good"])
     good = pki["good"]
+    dyn = security_from_file(auth, "dynamics")[0]  # the intruders even hold a valid password: no certificate
 
     def tls_intruder(tls):
-        return lambda eps: ZenohSettings(listen=(), connect=eps, tls=tls, connect_timeout_ms=500)
+        return lambda eps: ZenohSettings(listen=(), connect=eps, tls=tls, auth=dyn, connect_timeout_ms=500)
 
     def plain_tcp(eps):
-        return ZenohSettings(listen=(), connect=tuple("tcp/" + e[4:] for e in eps), connect_timeout_ms=500)
+        return ZenohSettings(listen=(), connect=tuple("tcp/" + e[4:] for e in eps), auth=dyn, connect_timeout_ms=500)
 
     intruders = {"other-ca": tls_intruder(pki["other"]),
                  "no-client-certificate": tls_intruder(TlsSettings(good.root_ca_certificate, mutual=False)),
                  "plain-tcp": plain_tcp}
-    ev = _run_attacked_unspoiled(tmp_path, auth, intruders, tls_intruder(good))
+    ev = _run_attacked_unspoiled(tmp_path, auth, intruders, lambda eps: role_settings(auth, "dynamics", eps))
     _check(ev, "tls")
 
 
@@ -317,9 +364,10 @@ def _launch(tmp, auth_file):
     log = tmp / "zenoh_sessions.jsonl"
     procs = Procs(tmp)
     try:
-        p = procs.start([PY, "-m", "spm_cli.main", "launch", "--duration", "1", "--no-plots", "--json", "--out",
-                         str(tmp / "run"), "--auth-file", str(auth_file)], "launch",
-                        env_with(**{"SPM_ZENOH_CONFIG_LOG": log}), death_signal=signal.SIGTERM)
+        argv = [PY, "-m", "spm_cli.main", "launch", "--duration", "1", "--no-plots", "--json", "--out", str(tmp / "run")]
+        if auth_file is not None:
+            argv += ["--auth-file", str(auth_file)]
+        p = procs.start(argv, "launch", env_with(**{"SPM_ZENOH_CONFIG_LOG": log}), death_signal=signal.SIGTERM)
         rc = p.wait(180)
         assert rc == 0, p.stderr()
         summary = p.lines[-1]
@@ -328,24 +376,33 @@ def _launch(tmp, auth_file):
     return summary, read_config_log(log)
 
 
-@pytest.mark.parametrize("kind", ["usrpwd", "tls"])
-def test_launch_with_an_auth_file(tmp_path, kind, request):
-    """``spm launch --auth-file``: server, servo and the launcher's own control session all authenticate."""
+@pytest.mark.parametrize("kind", ["per-run", "usrpwd", "tls"])
+def test_launch_authenticates_every_session(tmp_path, kind, request):
+    """``spm launch``: server, servo and the launcher's own control session all authenticate, each as its role,
+    with fresh credentials of the run's own (the default) or the user's ``--auth-file``."""
+    auth = None
     if kind == "usrpwd":
-        users = {"spm": "pw-" + secrets.token_hex(8)}
-        auth = write_auth_file(tmp_path / "sec", user="spm", password=users["spm"], users=users)
-    else:
-        pki = request.getfixturevalue("pki")
-        auth = write_auth_file(tmp_path / "sec", user="unused", password="unused", tls=pki["good"])
+        auth = make_credentials(tmp_path / "sec")
+    elif kind == "tls":
+        auth = make_credentials(tmp_path / "sec", tls=request.getfixturevalue("pki")["good"])
     s, sessions = _launch(tmp_path, auth)
     assert s["exit_codes"] == {"servo": 0, "dynamics_server": 0} and s["left_running"] == []
+    assert s["exit_code"] == 0 and s["ended_early"] is None
     assert s["snapshots"]["used"] > 0 and s["snapshots"]["rejected"] == {}
-    assert len(sessions) == 3  # server, servo, launcher
+    info = json.loads((tmp_path / "run" / "launch.json").read_text())
+    if auth is None:  # the run's own, private, in the run directory
+        assert info["credentials"] == str(tmp_path / "run" / "credentials" / "credentials.json")
+        assert stat.S_IMODE(os.stat(info["credentials"]).st_mode) == 0o600
+        assert stat.S_IMODE(os.stat(tmp_path / "run" / "credentials").st_mode) == 0o700
+        pw = load_credentials(info["credentials"]).users
+        run_dir_text = "".join(p.read_text(errors="replace") for p in (tmp_path / "run").glob("*.json"))
+        assert not any(v in run_dir_text for v in pw.values())  # no password outside the private files
+    else:
+        assert info["credentials"] == str(auth)
+    assert sorted(e["transport/auth/usrpwd/user"] for e in sessions) == ["dynamics", "launcher", "servo"]
     for e in sessions:
-        assert policy_violations(e) == []
-        if kind == "usrpwd":
-            assert e["transport/auth/usrpwd/user"] == "spm"
-        else:
+        assert policy_violations(e) == [] and e["access_control/enabled"] is True
+        if kind == "tls":
             assert all(parse_endpoint(x)[0] == "tls" for x in e.get("locators", []) + e["connect/endpoints"])
 
 
@@ -354,15 +411,15 @@ def test_a_session_without_credentials_cannot_reach_an_authenticated_process(tmp
 
     An authenticated peer can read the server's admin space (its locators, links and metrics:
     the documented limit), but no password is in it."""
-    users = {"spm": "pw-" + secrets.token_hex(8)}
-    auth = write_auth_file(tmp_path / "sec", user="spm", password=users["spm"], users=users)
+    auth = make_credentials(tmp_path / "sec")
+    users = load_credentials(auth).users
     procs = Procs(tmp_path)
     try:
         server = procs.start(server_argv("spmsec/plain" + secrets.token_hex(4), tmp_path / "server", auth_file=auth),
                              "dynamics_server", env_with())
         eps = tuple(server.wait_event("ready", 120)["endpoints"])
         plain = open_session(ZenohSettings(listen=(), connect=eps, connect_timeout_ms=500))
-        good = open_session(secure_settings(auth, listen=(), connect=eps))
+        good = open_session(role_settings(auth, "monitor", eps))
         try:
             deadline = time.monotonic() + 3.0
             while not good.info.peers_zid() and time.monotonic() < deadline:
@@ -373,7 +430,7 @@ def test_a_session_without_credentials_cannot_reach_an_authenticated_process(tmp
             zid = str(good.info.peers_zid()[0])
             admin = [r.ok.payload.to_bytes() for r in good.get(f"@/{zid}/**", timeout=3.0) if r.ok is not None]
             assert admin and any(eps[0].encode() in a for a in admin)  # readable: the locators
-            assert not any(users["spm"].encode() in a for a in admin)
+            assert not any(v.encode() in a for a in admin for v in users.values())
             assert [r for r in plain.get(f"@/{zid}/**", timeout=0.5) if r.ok is not None] == []
         finally:
             plain.close()

@@ -32,6 +32,7 @@ import pytest
 from protocol.zenoh_config import (DEFAULT_LISTEN, DEFAULT_MULTICAST_ADDRESS, ZenohSettings, build_config,
                                    effective_config, is_loopback_endpoint, policy_violations)
 from tests.support.security import PY, ROOT, Procs, env_with, is_loopback_ip, process_sockets, read_config_log
+from spm_model import OptionError
 
 pytestmark = pytest.mark.slow
 
@@ -115,9 +116,14 @@ def test_the_runs_really_ran(audited):
 
 
 def test_every_session_opened_is_logged_once_per_process(audited):
+    from experiments.bench_rt import BENCH_NAMESPACE
+
     roles = sorted(_role(e, audited["pids"]) for e in audited["entries"])
-    assert roles == sorted(["dynamics_server", "servo", "launcher", "monitor", "bench_sink", "bench_source"]), roles
-    by_role = {_role(e, audited["pids"]): e for e in audited["entries"]}
+    run_roles = ["dynamics_server", "servo", "launcher", "monitor"]
+    # the quick transport bench: one plain and one authenticated sink; per sink, the source opens two timed
+    # sessions and the one it streams on
+    assert roles == sorted(run_roles + ["bench_sink"] * 2 + ["bench_source"] * 6), roles
+    by_role = {_role(e, audited["pids"]): e for e in audited["entries"] if _role(e, audited["pids"]) in run_roles}
     eps = audited["info"]["endpoints"]
     # the real locators are the ones each process announced, and the others connect to exactly those
     assert by_role["dynamics_server"]["locators"] == eps["dynamics_server"]
@@ -126,7 +132,17 @@ def test_every_session_opened_is_logged_once_per_process(audited):
     for role in ("launcher", "monitor"):
         assert sorted(by_role[role]["connect/endpoints"]) == sorted(eps["dynamics_server"] + eps["servo"])
         assert by_role[role]["listen/endpoints"] == []
-    assert by_role["bench_source"]["connect/endpoints"] == by_role["bench_sink"]["locators"]
+    sinks = [e for e in audited["entries"] if _role(e, audited["pids"]) == "bench_sink"]
+    sources = [e for e in audited["entries"] if _role(e, audited["pids"]) == "bench_source"]
+    # the bench measures both: a plain pair, and a pair authenticated as the servo and the server would be
+    assert sorted(str(e["transport/auth/usrpwd/user"]) for e in sinks) == ["None", "servo"]
+    for sink in sinks:
+        mine = [e for e in sources if e["connect/endpoints"] == sink["locators"]]
+        assert len(mine) == 3, (sink["locators"], [e["connect/endpoints"] for e in sources])
+        user = sink["transport/auth/usrpwd/user"]
+        assert {e["transport/auth/usrpwd/user"] for e in mine} == {None if user is None else "dynamics"}
+        assert all(e["access_control/enabled"] is (user is not None) for e in mine + [sink])
+    assert BENCH_NAMESPACE and audited["bench"]["zenoh_one_way_plain_us"]["n"] > 0
 
 
 def test_every_logged_session_is_loopback_only_without_scouting(audited):
@@ -146,7 +162,15 @@ def test_every_logged_session_is_loopback_only_without_scouting(audited):
         if e["listen/endpoints"]:  # a listening session reports where it really listens
             assert e["locators"] and all(ep.startswith("tcp/127.0.0.1:") for ep in e["locators"]), who
         assert policy_violations(e) == [], who
-        assert e["transport/auth/usrpwd/user"] is None and e["transport/link/protocols"] is None, who
+        assert e["transport/link/protocols"] is None, who  # no TLS on loopback
+        role = _role(e, audited["pids"])
+        if role in _USER_OF:  # the run's sessions authenticate, each as its role, under access control
+            assert e["transport/auth/usrpwd/user"] == _USER_OF[role] and e["access_control/enabled"] is True, who
+            assert e["transport/auth/usrpwd/password"] == "<hidden>", who
+
+
+#: the zenoh user (protocol.credentials role) each process of a launch authenticates as
+_USER_OF = {"dynamics_server": "dynamics", "servo": "servo", "launcher": "launcher", "monitor": "monitor"}
 
 
 def test_processes_listen_on_loopback_only_in_the_kernel(audited):
@@ -311,9 +335,14 @@ def test_every_default_configuration_is_loopback_only():
     from servo_loop.process import ServoProcessConfig
 
     assert DEFAULT_LISTEN == ("tcp/127.0.0.1:0",)
-    server = config_from_args(build_parser().parse_args([]))
-    servo = ServoProcessConfig()
-    for name, listen, connect in (("ServerConfig()", ServerConfig().listen, ServerConfig().connect),
+    # no process runs unauthenticated unless told so in so many words
+    for make in (ServerConfig, ServoProcessConfig, lambda: config_from_args(build_parser().parse_args([]))):
+        with pytest.raises(OptionError, match="auth"):
+            make()
+    server = config_from_args(build_parser().parse_args(["--no-auth"]))
+    servo = ServoProcessConfig(no_auth=True)
+    for name, listen, connect in (("ServerConfig()", ServerConfig(no_auth=True).listen,
+                                   ServerConfig(no_auth=True).connect),
                                   ("dynamics_server CLI", server.listen, server.connect),
                                   ("ServoProcessConfig()", servo.listen, servo.connect)):
         assert all(is_loopback_endpoint(e) for e in listen + connect), name
@@ -321,7 +350,7 @@ def test_every_default_configuration_is_loopback_only():
         eff = effective_config(build_config(settings))
         assert policy_violations(eff) == [] and eff["scouting/multicast/enabled"] is False, name
     assert server.allow_remote is False and servo.allow_remote is False  # the configuration a bare CLI gives
-    assert servo.auth_file is None and LaunchOptions().auth_file is None
+    assert servo.auth_file is None and LaunchOptions().auth_file is None  # launch: fresh credentials per run
     eff = effective_config(build_config())  # what open_session() with no settings opens (the bench sink)
     assert eff["listen/endpoints"] == ["tcp/127.0.0.1:0"] and eff["connect/endpoints"] == []
     assert eff["scouting/multicast/enabled"] is False and eff["scouting/gossip/enabled"] is False

@@ -28,10 +28,11 @@ from pathlib import Path
 import pytest
 
 from protocol.zenoh_config import UserPassword, ZenohSettings, open_session, parse_endpoint, policy_violations
+from protocol.credentials import load_credentials
 from servo_loop.record import load_record
 from tests.support.processes import retry_spoiled_in
 from tests.support.security import (Procs, env_with, is_loopback_ip, process_sockets, read_config_log, server_argv,
-                              servo_argv, write_auth_file, write_servo_config)
+                              servo_argv, make_credentials, write_servo_config)
 
 pytestmark = pytest.mark.slow
 
@@ -120,14 +121,21 @@ def netns_host():
         assert _ip("link", "show", veth_host, check=False).returncode != 0, f"veth {veth_host} left behind"
 
 
+def _copy_private(src: Path, dst: Path) -> Path:
+    """``cp -rp``: the credentials directory with its owner-only modes (as ``scp -rp`` to another host)."""
+    shutil.copytree(src, dst, copy_function=shutil.copy2)
+    return dst
+
+
 def test_servo_and_dynamics_server_on_two_hosts_with_usrpwd(tmp_path, netns_host):
     h = netns_host
 
     def once(d):
-        users = {"dynamics": "dyn-" + secrets.token_hex(8), "servo": "servo-" + secrets.token_hex(8)}
-        # each "host" has its own file: its own identity, and the dictionary of the users it accepts
-        server_auth = write_auth_file(d / "server_host", user="dynamics", password=users["dynamics"], users=users)
-        servo_auth = write_auth_file(d / "servo_host", user="servo", password=users["servo"], users=users)
+        # one run's credentials (spm credentials DIR), copied privately to each "host" (docs/security.md)
+        made = make_credentials(d / "made")
+        users = load_credentials(made).users
+        server_auth = _copy_private(made.parent, d / "server_host") / made.name
+        servo_auth = _copy_private(made.parent, d / "servo_host") / made.name
         log = d / "zenoh_sessions.jsonl"
         env = env_with(**{"SPM_ZENOH_CONFIG_LOG": log})
         ns = f"spmsec/netns{secrets.token_hex(6)}"

@@ -62,7 +62,12 @@ FIXTURE_FILES = {
     "not_json.json": "{not json",
     "list.json": "[1, 2]",
     "auth_unknown.json": json.dumps({"usrpwd": {"bogus": 1}}),
-    "auth_nodict.json": json.dumps({"usrpwd": {"user": "u", "password": "p"}}),  # refused on a listening session
+    "auth_nodict.json": json.dumps({"usrpwd": {"user": "u", "password": "p"}}),  # the old format: refused
+    # well-formed credentials, but readable by others (mode 0644 as written here): refused for the mode
+    "creds_open.json": json.dumps({"kind": "spm-credentials", "version": 1, "dictionary_file": "creds_users.txt",
+                                   "users": {r: f"pw-{r}" for r in ("servo", "dynamics", "launcher", "monitor")}}),
+    "creds_users.txt": "".join(f"{r}:pw-{r}\n" for r in ("servo", "dynamics", "launcher", "monitor")),
+    "a_dir_with_creds/credentials.json": "{}",
     "empty_dir/": None,
     "dir.html/": None,
     "trace_bad/record.json": "{oops",
@@ -98,7 +103,7 @@ def make_fixtures(root: Path) -> None:
 def valid_servo_config() -> dict:
     from servo_loop.process import ServoProcessConfig
 
-    return json.loads(ServoProcessConfig(run={"duration_s": 1.0}, start_timeout_s=3.0).to_json())
+    return json.loads(ServoProcessConfig(run={"duration_s": 1.0}, start_timeout_s=3.0, no_auth=True).to_json())
 
 
 BASE = {
@@ -109,9 +114,9 @@ BASE = {
     "study": ["--out", "out", "--quick", "--no-progress"],
     "servo": ["--run-dir", "run"],
     "monitor": ["--connect", "tcp/127.0.0.1:9", "--namespace", "spm", "--duration", "1"],
-    "dynamics-server": ["--run-dir", "dyn"],
+    "dynamics-server": ["--run-dir", "dyn", "--no-auth"],
 }
-POSITIONALS = {"report": ["rep"]}  # valid positional arguments, replaced by a positional's bad value
+POSITIONALS = {"report": ["rep"], "credentials": ["cr"]}  # valid positional arguments, replaced by a positional's bad value
 
 
 def base_files() -> dict:
@@ -149,8 +154,10 @@ NAMESPACE_SHORT = ["a/**/b", ""]
 ENDPOINT = ["garbage", "tcp/10.1.2.3:7447", "tcp/127.0.0.1:99999"]  # malformed; not loopback; bad port
 TIMING = ["bogus", "pc:3:2", "period:0", "fast:1", "pc:nan:3"]
 DELAY = ["bogus", "const:-1", "uniform:5:1", "normal:x:1"]
-AUTH = ["{FIX}/missing.json", "{FIX}/not_json.json", "{FIX}/list.json", "{FIX}/auth_unknown.json"]
-AUTH_SHORT = ["{FIX}/missing.json", "{FIX}/not_json.json", "{FIX}/auth_nodict.json"]  # nodict: refused when listening
+AUTH = ["{FIX}/missing.json", "{FIX}/not_json.json", "{FIX}/list.json", "{FIX}/auth_unknown.json",
+        "{FIX}/creds_open.json"]
+AUTH_SHORT = ["{FIX}/missing.json", "{FIX}/auth_nodict.json", "{FIX}/creds_open.json"]
+TLS_REST = ("--tls-cert", "{FIX}/a_file.txt", "--tls-key", "{FIX}/a_file.txt")  # the other two TLS files
 STALENESS = ["bogus", "uniform:5:1", "trace:{FIX}/empty_dir", "trace:{FIX}/trace_bad"]
 # not tcp://HOST:PORT (no port, no host, port out of range, another protocol) nor local:N with 1 <= N <= 256
 SCHEDULER = ["bogus", "tcp://127.0.0.1", "tcp://:8786", "tcp://127.0.0.1:99999", "tls://127.0.0.1:8786", "local:0",
@@ -202,7 +209,13 @@ BAD_VALUES: dict[tuple[str, str], list] = {
     ("dynamics-server", "--extra-compute"): DELAY[1:3],
     ("dynamics-server", "--server-id"): ["", "x" * 65],
     ("dynamics-server", "--run-dir"): OUT_DIR,
-    ("dynamics-server", "--auth-file"): AUTH[:1] + AUTH[3:] + AUTH_SHORT[2:],
+    ("dynamics-server", "--auth-file"): AUTH[:1] + AUTH[3:] + AUTH_SHORT[1:2],
+    ("servo", "--auth-file"): AUTH_SHORT,
+    ("credentials", "directory"): ["{FIX}/a_file.txt", "{FIX}/a_dir_with_creds"],
+    ("credentials", "--tls-ca"): [V("{FIX}/missing.pem", extra=TLS_REST), V("{FIX}/a_file.txt", expect="--tls-cert")],
+    ("credentials", "--tls-cert"): [V("{FIX}/missing.pem", extra=("--tls-ca", "{FIX}/a_file.txt", "--tls-key",
+                                                                  "{FIX}/a_file.txt"))],
+    ("credentials", "--tls-key"): [V("{FIX}/empty_dir", extra=TLS_REST[:2] + ("--tls-ca", "{FIX}/a_file.txt"))],
     ("monitor", "--run-dir"): ["{FIX}/empty_dir",
                                V("rd", files=(("rd/launch.json", "{oops"),)),
                                V("rd", files=(("rd/launch.json", BAD_LAUNCH_JSON),)),
@@ -211,7 +224,7 @@ BAD_VALUES: dict[tuple[str, str], list] = {
                                     "options": {}})),))],
     ("monitor", "--connect"): ENDPOINT[:2],
     ("monitor", "--namespace"): NAMESPACE[2:3] + [""],
-    ("monitor", "--auth-file"): AUTH[:2],
+    ("monitor", "--auth-file"): AUTH[:2] + AUTH[4:],
     # paper: defined for 10 s, not for --minutes 10
     ("soak", "--trajectory"): ["{FIX}/bad_row.csv", "{FIX}/binary.csv", "paper", "aggressive:nan"],
     ("soak", "--out"): OUT_DIR,
@@ -248,6 +261,7 @@ BAD_VALUES: dict[tuple[str, str], list] = {
 RANGES: dict[tuple[str, str], list] = {
     ("dynamics-server", "--seed"): ["-1", str(2 ** 32)],
     ("dynamics-server", "--drop-probability"): ["-0.1", "1.5"],
+    ("dynamics-server", "--run-id"): ["-1", str(2 ** 64)],
 }
 
 # more bad values, for combinations with other options (which a type cannot know about)
@@ -287,7 +301,10 @@ CONFIG_CASES = [
     ("record-every-zero", {**_SC, "record_every": 0}, ["record_every", "0"]),
     ("autostart-string", {**_SC, "autostart": "yes"}, ["autostart", "yes"]),
     ("run-id-string", {**_SC, "run_id": "x"}, ["run_id", "'x'"]),
-    ("auth-file-missing", {**_SC, "auth_file": "/nonexistent/auth.json"}, ["auth", "/nonexistent/auth.json"]),
+    ("auth-file-missing", {**_SC, "auth_file": "/nonexistent/auth.json", "no_auth": False},
+     ["auth", "/nonexistent/auth.json"]),
+    ("no-credentials", {**_SC, "no_auth": False}, ["auth_file", "None", "credentials"]),
+    ("no-auth-string", {**_SC, "no_auth": "yes"}, ["no_auth", "yes"]),
     ("invalid-json", "{\"namespace\": ", ["servo_config.json", "JSON"]),
     ("json-array", "[1, 2]", ["servo_config.json", "[1, 2]"]),
 ]
@@ -495,7 +512,8 @@ def run_case(case: Case, fix: Path, root: Path, watch: ProcWatch, files_of: dict
     else:
         base += POSITIONALS.get(case.cmd, [])
         args = [] if case.config is not None else [f"{case.option}={value}"]
-    argv = [sys.executable, "-m", "spm_cli.main", case.cmd, *base, *args, *case.extra,
+    extra = [e.replace("{FIX}", str(fix)) for e in case.extra]
+    argv = [sys.executable, "-m", "spm_cli.main", case.cmd, *base, *args, *extra,
             *(["--json"] if case.json_flag else [])]
     marker = uuid.uuid4().hex
     env = {**os.environ, MARK: marker, "PYTHONPATH": os.pathsep.join(

@@ -5,6 +5,7 @@ import argparse
 import pytest
 
 from experiments import metrics
+from experiments.launch import EXIT_SUPERVISOR_STOP
 from spm_cli.commands import system_cmds
 from spm_cli.commands.demo import Demo, spoiled_by_a_stall
 
@@ -53,17 +54,18 @@ def test_a_burst_of_stalls_is_named_by_its_longest_and_its_sum(monkeypatch, caps
 def test_a_stop_of_the_controllers_own_is_not_repeated(monkeypatch, capsys):
     # no stall before it: the supervisor stopped a run the machine did not spoil; that is the result
     rc, n = _demo([_summary(1, stop_s=3.9, stalls=[[1.0, 80.0], [3.7, 6.0]]), _summary(2)], monkeypatch=monkeypatch)
-    assert (rc, n) == (0, 1) and "TABLE runs/launch-1" in capsys.readouterr().out
+    # the result is shown, and the exit code says the platform was stopped (experiments.launch.EXIT_SUPERVISOR_STOP)
+    assert (rc, n) == (EXIT_SUPERVISOR_STOP, 1) and "TABLE runs/launch-1" in capsys.readouterr().out
 
 
 def test_attempts_bound_the_repeats_and_one_means_none(monkeypatch, capsys):
     spoiled = [_summary(i, stop_s=2.0, reason="leg speed", stalls=[[1.99, 40.0]]) for i in range(1, 4)]
     rc, n = _demo(spoiled, attempts=3, monkeypatch=monkeypatch)
     out = capsys.readouterr().out
-    assert (rc, n) == (0, 3) and out.count("running the experiment again") == 2
+    assert (rc, n) == (EXIT_SUPERVISOR_STOP, 3) and out.count("running the experiment again") == 2
     assert out.rstrip().endswith("TABLE runs/launch-3")  # the last one is shown, stopped as it was
     rc, n = _demo(spoiled, attempts=1, monkeypatch=monkeypatch)
-    assert (rc, n) == (0, 1) and "again" not in capsys.readouterr().out
+    assert (rc, n) == (EXIT_SUPERVISOR_STOP, 1) and "again" not in capsys.readouterr().out
 
 
 def test_a_failed_launch_is_not_repeated_and_fails(monkeypatch, capsys):

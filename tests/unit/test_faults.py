@@ -72,6 +72,10 @@ def test_sustained_force_saturation_is_caught():
     loop = r[0]
     assert loop.supervisor.verdict.describe()["reason"] in ("force saturation", "tracking error", "leg soft limit")
     _assert_quick_stopped(*r, loop.supervisor.verdict.describe()["reason"], 1.0)
+    # the stop names the dynamics whose forces were commanded: the snapshot, its server and its age
+    snap = loop.stop_snapshot
+    assert snap["status"] == "fresh" and 0 <= snap["seq"] <= loop.active.seq and snap["server_id"] == "sim"
+    assert 0.0 <= snap["age_ms"] <= 10.0
 
 
 def test_saturation_across_a_stall_is_counted_in_ticks_not_wall_time():

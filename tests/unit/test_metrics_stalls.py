@@ -80,3 +80,9 @@ def test_the_human_summary_says_which_stall_preceded_a_stop():
             "before the stop)") in summary_table(s)
     s["supervisor_stop_after_stall"] = None
     assert "stall of this machine" not in summary_table(s)
+    s["supervisor"]["snapshot"] = {"seq": 1566, "server_id": "dynamics-server/0a1b2c3d", "status": "fresh",
+                                   "age_ms": 2.5}
+    assert "  dynamics in use: snapshot seq 1566 of server dynamics-server/0a1b2c3d, 2.50 ms old (fresh)" in \
+        summary_table(s)
+    s["supervisor"]["snapshot"] = {"seq": None, "server_id": None, "status": "fallback", "age_ms": 300.0}
+    assert "  dynamics in use: fallback dynamics (no server snapshot)" in summary_table(s)
