@@ -1,5 +1,6 @@
 # Set-up and everyday commands. Only Python >= 3.11 and make are needed: `make install`
-# creates .venv and installs the project with its test, plot and cluster (Dask) extras.
+# creates .venv, installs the project with its test, plot and cluster (Dask) extras, and compiles
+# every numba kernel into its cache (experiments/precompile.py), so that the first run starts at once.
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -13,6 +14,7 @@ $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test,plot,cluster]'
+	$(BIN)/python -m experiments.precompile
 	@touch $(STAMP)
 
 demo: install

@@ -45,12 +45,8 @@ from . import metrics
 CREDENTIALS_DIR = "credentials"  # RUN_DIR/credentials/: the run's credentials.json and users.txt, owner only
 
 #: ``spm launch`` / ``spm demo`` exit codes (documented in docs/experiments.md)
-EXIT_OK = 0  # the run ended at its end (or on the user's stop, then EXIT_INTERRUPTED)
-EXIT_FAILED = 1  # a process failed (exit code not 0) or was left running
-EXIT_BAD_INPUT = 2  # refused before anything started (one line names the option)
-EXIT_SUPERVISOR_STOP = 3  # the supervisor stopped the platform
-EXIT_ENDED_EARLY = 4  # a process ended the run early: a signal to it, a run-control message not the launcher's, ...
-EXIT_INTERRUPTED = 130  # the user's Ctrl-C / SIGTERM to the launcher: everything stopped cleanly
+from .exit_codes import (EXIT_BAD_INPUT, EXIT_ENDED_EARLY, EXIT_FAILED, EXIT_INTERRUPTED,  # noqa: E402,F401
+                         EXIT_OK, EXIT_SUPERVISOR_STOP)
 
 
 @dataclass(frozen=True)
@@ -183,11 +179,18 @@ def _run_dir(opts: LaunchOptions) -> Path:
     return Path("runs") / f"launch-{stamp}-{os.getpid()}"
 
 
-def launch(opts: LaunchOptions, log=lambda s: print(s, file=sys.stderr), watch=None) -> dict:
+def launch(opts: LaunchOptions, log=lambda s: print(s, file=sys.stderr), watch=None, on_summary=None,
+           progress=None) -> dict:
     """Run the two-process system once; returns the summary dict (also written to the run directory).
 
     ``watch(pids: dict)`` is called about every 50 ms while the run goes (the soak test samples
-    resident memory with it).
+    resident memory with it). ``on_summary(summary)`` is called as soon as the summary is
+    written, before the figures are drawn (the command line prints it then); if it returns False no
+    figures are drawn. ``progress(t)``
+    (a ``Telemetry`` or None) is called about every 0.25 s while the run goes, with the servo's
+    newest telemetry (a live progress line). The summary's ``phases_s``: ``startup`` (to both
+    processes ready), ``run`` (start command to the servo's last tick), ``summary`` (from the
+    last tick to the summary written) and, once drawn, ``figures``.
     """
     setup = RunSetup(opts)  # validates the trajectory (stroke), controller and drive options up front
     run_dir = _run_dir(opts)
@@ -238,9 +241,13 @@ def launch(opts: LaunchOptions, log=lambda s: print(s, file=sys.stderr), watch=N
         session, control = _control_session(stack, ns, ready_s["endpoints"] + ready_v["endpoints"], auth_file)
         if not _wait_liveliness(session, ns, timeout_s=10.0):
             raise RuntimeError("both processes announced ready but their liveliness tokens did not appear")
-        log(f"spm launch: both processes ready after {time.monotonic() - t_start:.1f} s; running "
+        t_ready = time.monotonic()
+        log(f"spm launch: both processes ready after {t_ready - t_start:.1f} s; running "
             f"{setup.duration_s:g} s ({run_dir})")
+        telemetry = _telemetry_ring(stack, session, ns) if progress is not None else None
         _send(control, run_id, "start", "launcher")
+        t_go = time.monotonic()
+        next_progress = t_go
         deadline = time.monotonic() + setup.duration_s + 30.0
         stop_sent = 0.0
         term_sent = False
@@ -254,7 +261,11 @@ def launch(opts: LaunchOptions, log=lambda s: print(s, file=sys.stderr), watch=N
                 term_sent = True
             if watch is not None:
                 watch(launch_info["pids"])
+            if telemetry is not None and time.monotonic() >= next_progress:
+                next_progress += 0.25
+                progress(_newest_telemetry(telemetry))
             time.sleep(0.05)
+        t_servo_done = time.monotonic()
         rc_servo = servo.finish(15.0)
         server_left_first = server.p.poll() is not None  # it ended before the launcher asked it to
         _send(control, run_id, "shutdown", "run over")
@@ -263,10 +274,49 @@ def launch(opts: LaunchOptions, log=lambda s: print(s, file=sys.stderr), watch=N
         summary["left_running"] = [c.name for c in (server, servo) if c.group_alive()]
         summary["ended_early"] = ended_early(summary, interrupted["sig"] is not None, server_left_first)
         summary["exit_code"] = exit_code(summary)
+        t_last_tick = _last_tick_monotonic(run_dir, summary, t_servo_done)
+        summary["phases_s"] = {"startup": t_ready - t_start, "run": t_last_tick - t_go,
+                               "summary": time.monotonic() - t_last_tick}
         (run_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=float) + "\n")
-        if opts.plots and summary.get("ticks"):
-            _plots(run_dir, summary, setup)
-        return summary
+    figures = on_summary(summary) if on_summary is not None else True
+    if opts.plots and summary.get("ticks") and figures is not False:
+        t0 = time.monotonic()
+        log(f"spm launch: drawing the figures into {run_dir / 'plots'} ...")
+        n = _plots(run_dir, summary, setup)
+        summary["phases_s"]["figures"] = time.monotonic() - t0
+        log(f"spm launch: {n} figures drawn in {summary['phases_s']['figures']:.1f} s")
+        (run_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=float) + "\n")
+    return summary
+
+
+def _last_tick_monotonic(run_dir: Path, summary: dict, fallback: float) -> float:
+    """The launcher's ``time.monotonic()`` of the servo's last tick (one host, one CLOCK_MONOTONIC)."""
+    try:
+        servo = json.loads((run_dir / "servo.json").read_text())
+        return (int(servo["t0_ns"]) + float(summary["loop"]["ticks"]) * 1e6) * 1e-9
+    except (OSError, ValueError, KeyError, TypeError):
+        return fallback
+
+
+def _telemetry_ring(stack: contextlib.ExitStack, session, ns: str):
+    """The servo's telemetry, newest only (a ring of one), for the progress line."""
+    import zenoh
+
+    from protocol.keys import Keys
+
+    return stack.enter_context(session.declare_subscriber(Keys(ns).telemetry, zenoh.handlers.RingChannel(1)))
+
+
+def _newest_telemetry(sub):
+    from protocol.codec import DecodeError, decode_telemetry
+
+    smp = sub.try_recv()
+    if smp is None:
+        return None
+    try:
+        return decode_telemetry(smp.payload.to_bytes())
+    except DecodeError:
+        return None
 
 
 def ended_early(summary: dict, interrupted: bool, server_left_first: bool) -> dict | None:
@@ -392,7 +442,8 @@ def summarize_run(run_dir: Path, setup: RunSetup, opts: LaunchOptions, rc_servo,
         out["error"] = "the servo's record is empty"
         return out
     applied = applied_force(cols, setup, opts)
-    s = metrics.summarize(cols, opts.controller, setup.controller_cfg.smc.s0_mps, setup.period_s, applied)
+    s = metrics.summarize(cols, opts.controller, setup.controller_cfg.smc.s0_mps, setup.period_s, applied,
+                          peak_force_limit_n=setup.model.params.actuator.peak_force_n)
     new = cols["snap_new"] > 0
     s.update({
         "trajectory": setup.legs.name,
@@ -445,13 +496,15 @@ def applied_force(cols, setup: RunSetup, opts: RunConfig) -> np.ndarray:
     return applied_force_xy(opts.disturbance, setup.model.params, opts.payload_error, cols["t_s"])
 
 
-def _plots(run_dir: Path, summary: dict, setup: RunSetup) -> None:
+def _plots(run_dir: Path, summary: dict, setup: RunSetup) -> int:
+    """The run's figures into ``run_dir/plots``; how many were drawn (0 and plots_error.txt on a failure)."""
     try:
-        from .plots import paper_figures, timing_figures
+        from .plots import run_figures
 
         cols = rec.load_record(run_dir)
         applied = applied_force(cols, setup, setup.cfg)
-        paper_figures({summary["controller"]: cols}, run_dir / "plots", setup.controller_cfg.smc.s0_mps, applied)
-        timing_figures(cols, run_dir / "plots", title=f"spm launch {run_dir.name}")
+        return len(run_figures(run_dir, summary["controller"], setup.controller_cfg.smc.s0_mps, applied,
+                               title=f"spm launch {run_dir.name}", cols=cols))
     except Exception as e:  # noqa: BLE001 -- plots are a convenience; the run's data is already written
         (run_dir / "plots_error.txt").write_text(f"{type(e).__name__}: {e}\n")
+        return 0

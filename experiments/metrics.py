@@ -90,8 +90,13 @@ def controlled_part(cols, applied_xy=None):
             float(cols["t_s"][n]))
 
 
-def summarize(cols, controller: str, s0_mps: float, period_s: float, applied_xy=None) -> dict:
-    """The summary figures; over the controlled part only when the supervisor stopped the run."""
+def summarize(cols, controller: str, s0_mps: float, period_s: float, applied_xy=None,
+              peak_force_limit_n: float | None = None) -> dict:
+    """The summary figures; over the controlled part only when the supervisor stopped the run.
+
+    ``peak_force_limit_n``: the drive's peak force (N); with it, ``peak_force_applied_n`` (the
+    commanded forces as the drive limits them) is given beside the commanded ``peak_force_n``.
+    """
     cols, applied_xy, stop_s = controlled_part(cols, applied_xy)
     if cols["t_s"].size == 0:
         return {"controller": controller, "duration_s": 0.0, "ticks": 0, "supervisor_stop_s": stop_s,
@@ -107,9 +112,17 @@ def summarize(cols, controller: str, s0_mps: float, period_s: float, applied_xy=
         "ticks": int(cols["t_s"].size),
         "rms_error": {k: float(np.sqrt(np.mean(e[:, i] ** 2))) for i, (k, _) in enumerate(AXES)},
         "max_error": {k: float(np.abs(e[:, i]).max()) for i, (k, _) in enumerate(AXES)},
+        # after the start transient: the paper trajectory's command starts 2.61 mm above home, where the
+        # platform stands, so the whole run's max z error is that offset at t = 0
+        "max_error_steady": {k: float(np.abs(e[steady, i]).max()) if np.any(steady) else None
+                             for i, (k, _) in enumerate(AXES)},
+        "start_error": {k: float(e[0, i]) for i, (k, _) in enumerate(AXES)},
         "max_abs_s": float(np.abs(s).max()),
         "frac_outside_boundary": float(np.mean(np.any(np.abs(s) > s0_mps, axis=1))),
-        "peak_force_n": float(np.abs(u).max()),
+        "peak_force_n": float(np.abs(u).max()),  # commanded
+        "peak_force_applied_n": (float(np.minimum(np.abs(u), peak_force_limit_n).max())
+                                 if peak_force_limit_n is not None else None),
+        "drive_peak_force_n": peak_force_limit_n,
         "saturated_frac": float(np.mean(limited)),
         # after the start transient (the command starts already moving): the paper's "no saturation"
         "saturated_frac_steady": float(np.mean(limited[steady])) if np.any(steady) else 0.0,

@@ -31,6 +31,11 @@ from matplotlib.lines import Line2D  # noqa: E402
 
 from . import metrics  # noqa: E402
 
+# Titles at a fixed height above their axes: with ``axes.titley`` unset, matplotlib places every title
+# above the axes' tick labels by measuring them at each draw (``_update_title_position``), which took
+# 5 of 12 s of a run's seven figures here. No figure of ours has tick labels on top.
+matplotlib.rcParams["axes.titley"] = 1.0
+
 DPI = 110
 PEAK_FORCE_N = 720.0  # the drive's peak force (paper, section 2)
 LIMITED_BIT = 4  # servo_loop.drive.Status.LIMITED: a force command was clipped to the peak force
@@ -68,6 +73,19 @@ def _styles(names: list[str]) -> dict:
     return {n: _style(n, others) for n in names}
 
 
+def _margins(fig, left: float, right: float, top: float, bottom: float, hspace: float | None = None,
+             wspace: float | None = None) -> None:
+    """Fixed margins in inches (and the subplots' spacing as fractions), instead of ``tight_layout``.
+
+    ``tight_layout`` measures every tick label of every axis to place the axes, and that was most
+    of the time spent on a run's figures (5 of 13 s for seven); each figure's layout is known, so
+    its margins are set once.
+    """
+    w, h = fig.get_size_inches()
+    fig.subplots_adjust(left=left / w, right=1 - right / w, top=1 - top / h, bottom=bottom / h,
+                        hspace=hspace, wspace=wspace)
+
+
 def _save(fig, path: Path) -> Path:
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
@@ -88,9 +106,13 @@ def _default_home() -> np.ndarray:
 # The paper's Figures 4-7
 
 
+PAPER_FIGURES = ("fig4", "fig5", "fig6", "fig7")
+TIMING_FIGURES = ("loop_timing", "staleness", "stage_times")
+
+
 def paper_figures(runs: dict[str, dict], out_dir: Path, s0_mps: float, applied_xy: np.ndarray | None,
                   leg: int = 1, *, home: np.ndarray | None = None,
-                  peak_force_n: float = PEAK_FORCE_N) -> list[Path]:
+                  peak_force_n: float = PEAK_FORCE_N, only=None) -> list[Path]:
     """Write the paper's Figures 4-7 for every run in ``runs`` (controller name -> columns).
 
     ``applied_xy`` is the (n, 2) horizontal force on the upper body (N) against which the
@@ -100,10 +122,12 @@ def paper_figures(runs: dict[str, dict], out_dir: Path, s0_mps: float, applied_x
     of the command drawn in Fig. 4, which the paper's trajectory (21) gives as offsets.
     Without ``applied_xy`` Fig. 7 shows the estimate alone. Bad input (no run, a leg outside
     1..6, an ``applied_xy`` not matching the runs) raises ValueError before anything is written.
-    Returns the paths written, in figure order.
+    ``only``: the names of ``PAPER_FIGURES`` to draw (default all). Returns the paths written,
+    in figure order.
     """
     if not runs:
         raise ValueError("paper_figures needs at least one run")
+    want = set(PAPER_FIGURES if only is None else only)
     if not 1 <= int(leg) <= 6:
         raise ValueError(f"leg must be 1..6, got {leg!r}")
     leg = int(leg)
@@ -120,15 +144,55 @@ def paper_figures(runs: dict[str, dict], out_dir: Path, s0_mps: float, applied_x
                                  f"{np.asarray(runs[n]['t_s']).size} ticks")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    paths = [
-        _fig4(runs, names, styles, out_dir / "fig4_tracking_errors.png", home),
-        _fig5(runs, names, styles, out_dir / "fig5_sliding_functions.png", s0_mps, leg),
-        _fig6(runs, names, styles, out_dir / "fig6_control_forces.png", leg, peak_force_n),
-    ]
-    p7 = _fig7(runs, names, styles, out_dir / "fig7_disturbance.png", applied_xy)
+    paths = []
+    if "fig4" in want:
+        paths.append(_fig4(runs, names, styles, out_dir / "fig4_tracking_errors.png", home))
+    if "fig5" in want:
+        paths.append(_fig5(runs, names, styles, out_dir / "fig5_sliding_functions.png", s0_mps, leg))
+    if "fig6" in want:
+        paths.append(_fig6(runs, names, styles, out_dir / "fig6_control_forces.png", leg, peak_force_n))
+    p7 = _fig7(runs, names, styles, out_dir / "fig7_disturbance.png", applied_xy) if "fig7" in want else None
     if p7 is not None:
         paths.append(p7)
     return paths
+
+
+#: The two halves of a run's seven figures, of about equal drawing time (measured 16 December).
+FIGURE_GROUPS = (("fig4", "stage_times"), ("fig5", "fig6", "fig7", "loop_timing", "staleness"))
+
+
+def _draw_group(run_dir: str, group, controller: str, s0_mps: float, applied_xy, title: str, cols=None) -> list:
+    """One process's share of ``run_figures``: the figures named in ``group`` (the record read if not given)."""
+    if cols is None:
+        from servo_loop import record as rec
+
+        cols = rec.load_record(Path(run_dir))
+    out = Path(run_dir) / "plots"
+    paths = paper_figures({controller: cols}, out, s0_mps, applied_xy, only=[g for g in group if g in PAPER_FIGURES])
+    paths += timing_figures(cols, out, title=title, only=[g for g in group if g in TIMING_FIGURES])
+    return [str(p) for p in paths]
+
+
+def run_figures(run_dir: Path, controller: str, s0_mps: float, applied_xy, title: str, parallel: bool = False,
+                cols=None) -> list[Path]:
+    """A run's seven figures (the paper's 4-7 and the three timing ones) into ``run_dir/plots``.
+
+    ``cols``: the run's record, if already loaded. With ``parallel``, half of them are drawn in a
+    second process (``spawn``: the caller may hold threads, e.g. zenoh's) while this one draws
+    the other half; on this shared 2-core VM under load the second process's start-up (numpy,
+    matplotlib) cost more than it saved (5.1-5.5 s against 3.4 s serial, 16 December), so it is
+    off by default. Returns the paths written.
+    """
+    import concurrent.futures
+    import multiprocessing
+
+    a, b = FIGURE_GROUPS
+    if not parallel:
+        return [Path(p) for p in _draw_group(str(run_dir), a + b, controller, s0_mps, applied_xy, title, cols)]
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        other = pool.submit(_draw_group, str(run_dir), b, controller, s0_mps, applied_xy, title)
+        mine = _draw_group(str(run_dir), a, controller, s0_mps, applied_xy, title, cols)
+        return [Path(p) for p in mine + other.result()]
 
 
 def _fig4(runs, names, styles, path, home) -> Path:
@@ -170,7 +234,7 @@ def _fig4(runs, names, styles, path, home) -> Path:
     fig.legend(handles=handles, loc="upper right", ncol=len(handles), fontsize=9, frameon=False)
     fig.suptitle("Fig. 4  Tracking errors in the operating coordinates (true pose - command)", x=0.01,
                  ha="left")
-    fig.tight_layout(rect=(0, 0, 1, 0.96))
+    _margins(fig, left=0.75, right=0.7, top=1.05, bottom=0.6, hspace=0.32, wspace=0.5)
     return _save(fig, path)
 
 
@@ -201,7 +265,7 @@ def _fig5(runs, names, styles, path, s0, leg) -> Path:
         ax.legend(fontsize=8, loc="upper right", ncol=2, framealpha=0.8)
     axes[-1, 0].set_xlabel("time (s)")
     fig.suptitle(f"Fig. 5  Sliding function of leg {leg} and the boundary layer", x=0.01, ha="left")
-    fig.tight_layout()
+    _margins(fig, left=0.85, right=0.2, top=0.65, bottom=0.55, hspace=0.3)
     return _save(fig, path)
 
 
@@ -261,7 +325,7 @@ def _fig6(runs, names, styles, path, leg, peak) -> Path:
         fig.legend(handles=handles, loc="upper right", ncol=len(handles), fontsize=9, frameon=False)
     axes[-1, 0].set_xlabel("time (s)")
     fig.suptitle(f"Fig. 6  Commanded force u{leg} of leg {leg}", x=0.01, ha="left")
-    fig.tight_layout(rect=(0, 0, 1, 0.97) if handles else (0, 0, 1, 1))
+    _margins(fig, left=0.85, right=0.2, top=0.7, bottom=0.55, hspace=0.3)
     return _save(fig, path)
 
 
@@ -307,7 +371,7 @@ def _fig7(runs, names, styles, path, applied_xy) -> Path | None:
     fig.legend(handles=handles, loc="upper right", ncol=len(handles), fontsize=9, frameon=False)
     axes[-1].set_xlabel("time (s)")
     fig.suptitle("Fig. 7  Applied and estimated horizontal force at the centroid", x=0.01, ha="left")
-    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    _margins(fig, left=0.85, right=0.2, top=0.7, bottom=0.55, hspace=0.3)
     return _save(fig, path)
 
 
@@ -351,18 +415,29 @@ def _hist_log(ax, a: np.ndarray, unit: str, color: str, bins: int = 80) -> None:
     ax.legend(fontsize=8, loc="upper center")
 
 
-def timing_figures(cols: dict, out_dir: Path, title: str = "") -> list[Path]:
+def timing_figures(cols: dict, out_dir: Path, title: str = "", only=None) -> list[Path]:
     """Write ``loop_timing.png``, ``staleness.png`` and ``stage_times.png`` for one run.
 
     The measured period ``dt_us`` of the first tick (no previous tick, recorded as 0) is left
     out of its histogram. Missing columns are drawn as "no data" rather than failing.
+    ``only``: the names of ``TIMING_FIGURES`` to draw (default all).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     prefix = f"{title}: " if title else ""
+    want = set(TIMING_FIGURES if only is None else only)
     paths = []
+    if "loop_timing" in want:
+        paths.append(_loop_timing(cols, out_dir, prefix))
+    if "staleness" in want:
+        paths.append(_staleness(cols, out_dir, prefix))
+    if "stage_times" in want:
+        paths.append(_stage_times(cols, out_dir, prefix))
+    return paths
 
-    # wake-up latency and measured period
+
+def _loop_timing(cols: dict, out_dir: Path, prefix: str) -> Path:
+    """Wake-up latency and measured period of the tick, log-count histograms."""
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.4))
     wake = _finite(cols.get("wake_late_us", []))
     dt = np.asarray(cols.get("dt_us", []), dtype=float)
@@ -374,10 +449,12 @@ def timing_figures(cols: dict, out_dir: Path, title: str = "") -> list[Path]:
     axes[1].set_title("measured tick period")
     axes[1].set_xlabel("dt (us)")
     fig.suptitle(f"{prefix}servo loop timing", x=0.01, ha="left")
-    fig.tight_layout()
-    paths.append(_save(fig, out_dir / "loop_timing.png"))
+    _margins(fig, left=0.75, right=0.2, top=0.6, bottom=0.55, wspace=0.2)
+    return _save(fig, out_dir / "loop_timing.png")
 
-    # staleness of the dynamics snapshot in use
+
+def _staleness(cols: dict, out_dir: Path, prefix: str) -> Path:
+    """The age of the dynamics snapshot in use: histogram, over the run, the first 100 ms."""
     fig = plt.figure(figsize=(12, 6.4))
     gs = fig.add_gridspec(2, 2, width_ratios=(1, 1.6))
     ax_h = fig.add_subplot(gs[:, 0])
@@ -435,10 +512,12 @@ def timing_figures(cols: dict, out_dir: Path, title: str = "") -> list[Path]:
     for ax in (ax_h, ax_t, ax_z):
         ax.grid(True, alpha=0.3)
     fig.suptitle(f"{prefix}age of the dynamics snapshot in use", x=0.01, ha="left")
-    fig.tight_layout()
-    paths.append(_save(fig, out_dir / "staleness.png"))
+    _margins(fig, left=0.75, right=0.2, top=0.6, bottom=0.55, hspace=0.35, wspace=0.22)
+    return _save(fig, out_dir / "staleness.png")
 
-    # time per stage of a tick
+
+def _stage_times(cols: dict, out_dir: Path, prefix: str) -> Path:
+    """Time per stage of a tick, box plots on a log axis against the 1 ms period."""
     stages = [k for k in ("read_us", "poll_us", "update_us", "write_us", "publish_us", "compute_us")]
     data = [_finite(cols.get(k, [])) for k in stages]
     data = [np.clip(d, 1e-3, None) for d in data]  # log axis: a zero duration is drawn at 1 ns
@@ -466,9 +545,8 @@ def timing_figures(cols: dict, out_dir: Path, title: str = "") -> list[Path]:
     ax.set_title("box: p25-p75, whiskers: p1-p99, dots beyond", fontsize=9)
     ax.grid(True, alpha=0.3, axis="y", which="both")
     fig.suptitle(f"{prefix}time spent in each stage of a tick", x=0.01, ha="left")
-    fig.tight_layout()
-    paths.append(_save(fig, out_dir / "stage_times.png"))
-    return paths
+    _margins(fig, left=0.85, right=0.2, top=0.7, bottom=0.75)
+    return _save(fig, out_dir / "stage_times.png")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -105,19 +105,26 @@ def warm_up_kernels(setup: SimulationSetup) -> None:
     loop.run()
 
 
-def simulate(opts: RunOptions, setup: SimulationSetup | None = None, warm: bool = True):
-    """Run one deterministic simulation; returns ``(summary, columns)``."""
+def simulate(opts: RunOptions, setup: SimulationSetup | None = None, warm: bool = True, progress=None):
+    """Run one deterministic simulation; returns ``(summary, columns)``.
+
+    ``progress(view)``: an observer (``ServoLoop.observe``) called every 10th tick with the
+    ``TickView`` (a live progress line); it reads, never changes, the run.
+    """
     setup = setup if setup is not None else SimulationSetup(opts)
     if warm:
         warm_up_kernels(setup)
     loop, plant = setup.build()
+    if progress is not None:
+        loop.observe(progress, every=10)
     loop.warm_up()
     t0 = time.perf_counter()
     stats = loop.run()
     wall = time.perf_counter() - t0
     cols = loop.record.columns()
     applied = setup.applied_force(cols["t_s"])
-    summary = metrics.summarize(cols, opts.controller, loop.controller.s0_mps, setup.period_s, applied)
+    summary = metrics.summarize(cols, opts.controller, loop.controller.s0_mps, setup.period_s, applied,
+                                peak_force_limit_n=loop.drive.peak_force_n)
     summary.update({
         "trajectory": setup.legs.name,
         "disturbance": setup.disturbance.name,

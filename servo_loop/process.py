@@ -52,7 +52,7 @@ from .rt import RtSettings, apply_rt, effective_spin_us, release_rt
 if TYPE_CHECKING:  # the loop (numba kernels) is imported where it runs, not for --help
     from .loop import ServoLoop
 
-CONFIG_NAME = "servo_config.json"
+from .cli import CONFIG_NAME, build_parser  # noqa: F401 - the command line, light to import
 CONTROL_EVERY = 10  # ticks between two looks at the run-control subscriber (10 ms at 1 ms)
 
 
@@ -221,6 +221,7 @@ class ServoParts:
     run_id: int
     drive: object  # servo_loop.drive.Drive
     clock: object  # servo_loop.clock.RealClock
+    bounds: object = None  # protocol.plausibility.PlausibilityBounds of the model, taken once in build
 
 
 def build(cfg: ServoProcessConfig, run_dir: Path) -> ServoParts:
@@ -239,6 +240,9 @@ def build(cfg: ServoProcessConfig, run_dir: Path) -> ServoParts:
     parts = ServoParts(cfg=cfg, run_dir=run_dir, setup=setup, rt=rt, settings=settings, keys=Keys(cfg.namespace),
                        run_id=cfg.run_id or new_run_id(), drive=setup.drive(realtime=True, run_dir=run_dir),
                        clock=RealClock(spin_us=effective_spin_us(rt)))
+    from protocol.plausibility import PlausibilityBounds
+
+    parts.bounds = PlausibilityBounds.from_model(setup.model)  # the gate's physics bounds, before any socket
     _warm(parts)
     return parts
 
@@ -251,8 +255,11 @@ def _warm(parts: ServoParts) -> None:
 
     from .clock import VirtualClock
 
+    from protocol.plausibility import PlausibilityCheck, StateHistory
+
     codec.warm_up()
     codec.ServoStateEncoder()(ServoState.empty())
+    PlausibilityCheck(parts.setup.model, StateHistory(), parts.bounds).warm_up()
     parts.setup.build_loop(VirtualClock(), NullLink(), rec.MemoryRecord(1), drive=parts.drive).warm_up()
 
 
@@ -373,24 +380,6 @@ def summarise(parts: ServoParts, loop: ServoLoop, link_counts: dict, control_cou
     }
 
 
-def build_parser(p: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
-    p = p or argparse.ArgumentParser(prog="python -m servo_loop", description=__doc__.split("\n")[0])
-    p.add_argument("--run-dir", required=True, help="run directory: servo_config.json in, record and servo.json out")
-    p.add_argument("--config", default=None, help=f"configuration file (default RUN_DIR/{CONFIG_NAME})")
-    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
-                   help="zenoh endpoint of the dynamics server (overrides the configuration)")
-    p.add_argument("--namespace", default=None, help="key-expression namespace (overrides the configuration)")
-    p.add_argument("--drive", default=None, metavar="NAME|module:callable",
-                   help="the drive factory (overrides the configuration's run.drive; default simulated)")
-    p.add_argument("--autostart", action="store_true",
-                   help="start when the dynamics server is alive instead of waiting for a launcher's start")
-    p.add_argument("--auth-file", default=None, help="the run's credentials file (spm credentials DIR makes one; "
-                                                     "overrides the configuration's auth_file)")
-    p.add_argument("--no-auth", action="store_true", help="run without credentials (still loopback only): any "
-                                                          "local process could then join")
-    return p
-
-
 def load_config(a) -> tuple[ServoProcessConfig, Path]:
     """The configuration the arguments name, with their overrides applied (validated)."""
     run_dir = Path(a.run_dir)
@@ -455,7 +444,8 @@ def run(parts: ServoParts) -> int:
     run_dir.mkdir(parents=True, exist_ok=True)
     with contextlib.ExitStack() as stack:
         session = _isolate_loop_cpu(stack, open_session, parts.settings)
-        link = stack.enter_context(ZenohLink(session, keys, parts.run_id, model=parts.setup.model))
+        link = stack.enter_context(ZenohLink(session, keys, parts.run_id, model=parts.setup.model,
+                                                bounds=parts.bounds))
         inbox = ControlInbox(stack.enter_context(session.declare_subscriber(keys.control,
                                                                             zenoh.handlers.FifoChannel(16))),
                              parts.run_id)

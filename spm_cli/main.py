@@ -50,20 +50,53 @@ def emit_json(obj) -> None:
     sys.stdout.flush()
 
 
-def build_parser() -> argparse.ArgumentParser:
+def version() -> str:
+    """The installed distribution's version (``stewart-rt``), or the source tree's when not installed."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("stewart-rt")
+    except metadata.PackageNotFoundError:
+        return "0+unknown"
+
+
+class _Version(argparse.Action):
+    """``--version``, looked up only when asked for (importlib.metadata costs ~0.1 s of every start)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"spm {version()}")
+        parser.exit()
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The ``spm`` parser. ``only``: add the options of that subcommand alone (the others get their name and
+    help line), so that ``spm CMD --help`` and a run import only what ``CMD`` needs; None: every subcommand's."""
     p = OneLineParser(prog="spm", description="Stewart platform real-time control: model, simulation, "
                                               "two-process servo and dynamics server, experiments.")
+    p.add_argument("--version", action=_Version, nargs=0, help="print the version and exit")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
     sub.required = True
     for cmd in commands.ALL:
         sp = sub.add_parser(cmd.name, help=cmd.help, description=cmd.help)
-        cmd.add_arguments(sp)
+        if only is None or cmd.name == only:
+            cmd.add_arguments(sp)
         sp.set_defaults(_cmd=cmd)
     return p
 
 
+def _command_named(argv: list[str]) -> str | None:
+    """The subcommand ``argv`` names (its first word that is one), or None."""
+    names = {c.name for c in commands.ALL}
+    for a in argv:
+        if not a.startswith("-"):
+            return a if a in names else None
+    return None
+
+
 def main(argv=None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    name = _command_named(argv)
+    parser = build_parser(only=name) if name is not None else build_parser(only="")
     args = parser.parse_args(argv)
     try:
         return int(args._cmd.run(args) or 0)

@@ -5,15 +5,17 @@ from __future__ import annotations
 from ..args import add_json
 
 
+#: experiments.bench.SECTIONS' names, here so that ``spm bench --help`` imports no numpy (a test keeps them equal)
+SECTION_NAMES = ("loop", "model", "servo", "transport")
+
+
 class Bench:
     name = "bench"
     help = "benchmarks: medians after warm-up in microseconds, kernels against their numpy references"
 
     def add_arguments(self, p):
-        from experiments.bench import SECTIONS
-
         p.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke run, noisier figures)")
-        p.add_argument("--only", action="append", choices=sorted(SECTIONS), help="run only this section (repeatable)")
+        p.add_argument("--only", action="append", choices=SECTION_NAMES, help="run only this section (repeatable)")
         add_json(p)
 
     def run(self, args):

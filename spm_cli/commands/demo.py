@@ -41,22 +41,35 @@ class Demo:
         RunSetup(opts)  # the trajectory over the run, validated before anything is printed or started
         print("spm demo: the paper's experiment (trajectory 21, disturbance 22.a, enhanced SMC, 64 kg) on the "
               "two-process system: a 1 ms servo and a 2-3 ms dynamics server over zenoh.\n", flush=True)
+        from ..progress import ProgressLine
+
         attempts = int(args.attempts)
         for i in range(1, attempts + 1):
-            summary = launch(opts)
-            st = spoiled_by_a_stall(summary)
-            if st is None or i == attempts or not self._clean_exit(summary):
+            line = ProgressLine(opts.duration_s, "demo ")
+            decided = {}
+
+            def on_summary(summary, i=i, line=line, decided=decided):
+                line.done()
+                st = spoiled_by_a_stall(summary)
+                decided["again"] = st is not None and i < attempts and self._clean_exit(summary)
+                if decided["again"]:
+                    sup = summary.get("supervisor") or {}
+                    print(f"run {i} of at most {attempts}: the supervisor stopped the platform at t = "
+                          f"{summary['supervisor_stop_s']:.3f} s ({sup.get('reason')}), {stall_text(st)}"
+                          + (f" ({st['stalled_ms']:.0f} ms of stalls in the {STOP_AFTER_STALL_S:g} s before)"
+                             if st["stalls"] > 1 else "")
+                          + f": {st['why']}. Its run directory is kept "
+                          f"({summary.get('run_dir')}); running the experiment again.\n", flush=True)
+                    return False  # no figures for a run this machine spoiled: the next attempt follows at once
+                if i > 1:
+                    print(f"(run {i}: the runs before it were stopped after stalls of this machine, see above)")
+                print(launch_table(summary), flush=True)
+                return True
+
+            summary = launch(opts, on_summary=on_summary, progress=line.update_from_telemetry if line.enabled
+                             else None)
+            if not decided.get("again"):
                 break
-            sup = summary.get("supervisor") or {}
-            print(f"run {i} of at most {attempts}: the supervisor stopped the platform at t = "
-                  f"{summary['supervisor_stop_s']:.3f} s ({sup.get('reason')}), {stall_text(st)}"
-                  + (f" ({st['stalled_ms']:.0f} ms of stalls in the {STOP_AFTER_STALL_S:g} s before)"
-                     if st["stalls"] > 1 else "")
-                  + f": {st['why']}. Its run directory is kept "
-                  f"({summary.get('run_dir')}); running the experiment again.\n", flush=True)
-        if i > 1:
-            print(f"(run {i}: the runs before it were stopped after stalls of this machine, see above)")
-        print(launch_table(summary))
         from experiments.launch import exit_code
 
         return exit_code(summary)  # experiments.launch.EXIT_*: a supervisor stop is 3, documented

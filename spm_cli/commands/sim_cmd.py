@@ -23,17 +23,66 @@ def snap_text(snap: dict) -> str:
             f"({snap['status']})")
 
 
+def stopped_lines(s: dict) -> list[str]:
+    """The STOPPED line of a run the supervisor stopped, with what preceded it (a stall) and the dynamics in use."""
+    lines = []
+    sup = s.get("supervisor") or {}
+    what = sup.get("reason")
+    if sup.get("leg") is not None and sup.get("value") is not None:
+        name, unit = _BREACH_VALUE.get(what, ("value", ""))
+        what += f" (leg {sup['leg']}, {name} {sup['value']:.6g}{unit})"
+    lines.append(f"STOPPED by the supervisor at t = {s['supervisor_stop_s']:.3f} s: {what} "
+                 f"(the figures below cover the run until then)")
+    snap = sup.get("snapshot")
+    if snap:  # the model the commanded forces came from: a forged or broken one shows as such
+        lines.append(f"  dynamics in use: {snap_text(snap)}")
+    st = s.get("supervisor_stop_after_stall")
+    if st:
+        from experiments.metrics import STOP_AFTER_STALL_S
+
+        burst = (f"; {st['stalled_ms']:.0f} ms of stalls in the {1e3 * STOP_AFTER_STALL_S:.0f} ms before the stop"
+                 if st["stalls"] > 1 else "")
+        lines.append(f"  {stall_text(st)} (it ended at t = {st['t_s']:.3f} s{burst}): {st['why']}")
+    return lines
+
+
+_AXES = ("x_mm", "y_mm", "z_mm", "alpha_deg", "beta_deg", "gamma_deg")
+
+
+def error_rows(s: dict) -> list[str]:
+    """The tracking-error table: RMS, max, max after the start transient, and the command's start offset."""
+    def row(label, e):
+        return (f"{label:13s}{e['x_mm']:8.3f} {e['y_mm']:8.3f} {e['z_mm']:8.3f}  {e['alpha_deg']:9.4f} "
+                f"{e['beta_deg']:9.4f}  {e['gamma_deg']:9.4f}")
+
+    out = ["              x mm     y mm     z mm  alpha deg  beta deg  gamma deg", row("rms error", s["rms_error"]),
+           row("max error", s["max_error"])]
+    steady = s.get("max_error_steady")
+    if steady and all(steady.get(k) is not None for k in _AXES):
+        out.append(row("max, t>=0.1s", steady))
+    start = s.get("start_error")
+    if start and all(start.get(k) is not None for k in _AXES):
+        out.append(row("start offset", start))
+        if max(abs(start[k]) for k in ("x_mm", "y_mm", "z_mm")) > 0.5:
+            out.append("  (the command starts away from where the platform stands: trajectory (21) starts 2.61 mm "
+                       "above home, so the max z error is that offset at t = 0)" if s.get("trajectory") == "paper"
+                       else "  (the command starts away from where the platform stands: the max error includes it)")
+    return out
+
+
 def summary_table(s: dict) -> str:
     """Human-readable summary of a run."""
-    lines = [f"controller {s['controller']}, trajectory {s.get('trajectory')}, disturbance {s.get('disturbance')}, "
+    lines = []
+    if s.get("supervisor_stop_s") is not None:  # first: everything below is of a run cut short
+        lines += stopped_lines(s)
+    lines += [f"controller {s['controller']}, trajectory {s.get('trajectory')}, disturbance {s.get('disturbance')}, "
              f"staleness {s.get('staleness_model', '-')}, {s['duration_s']:.3f} s"]
-    lines.append("              x mm     y mm     z mm  alpha deg  beta deg  gamma deg")
-    for k in ("rms_error", "max_error"):
-        e = s[k]
-        lines.append(f"{k[:3]} error  {e['x_mm']:8.3f} {e['y_mm']:8.3f} {e['z_mm']:8.3f}  {e['alpha_deg']:9.4f} "
-                     f"{e['beta_deg']:9.4f}  {e['gamma_deg']:9.4f}")
+    lines += error_rows(s)
+    applied = s.get("peak_force_applied_n")
+    force = (f"peak force commanded {s['peak_force_n']:.0f} N, applied {applied:.0f} N (drive peak "
+             f"{s['drive_peak_force_n']:.0f} N)" if applied is not None else f"peak force {s['peak_force_n']:.0f} N")
     lines.append(f"max |s| {s['max_abs_s']:.4f} m/s, outside boundary layer {100 * s['frac_outside_boundary']:.2f}% "
-                 f"of ticks; peak force {s['peak_force_n']:.0f} N, limited {100 * s['saturated_frac']:.3f}% of ticks; "
+                 f"of ticks; {force}, limited {100 * s['saturated_frac']:.3f}% of ticks; "
                  f"chattering index {s['chattering_index_n']:.1f} N (after 0.1 s: "
                  f"{s.get('chattering_index_steady_n', float('nan')):.1f} N)")
     d = s.get("disturbance_estimate")
@@ -42,24 +91,6 @@ def summary_table(s: dict) -> str:
                      f"relative RMS error x {d['x_rel_rms']:.3f} y {d['y_rel_rms']:.3f}")
     elif d:
         lines.append("disturbance estimate: not computed (it is judged from t >= 2 s; this run is shorter)")
-    if s.get("supervisor_stop_s") is not None:
-        sup = s.get("supervisor") or {}
-        what = sup.get("reason")
-        if sup.get("leg") is not None and sup.get("value") is not None:
-            name, unit = _BREACH_VALUE.get(what, ("value", ""))
-            what += f" (leg {sup['leg']}, {name} {sup['value']:.6g}{unit})"
-        lines.append(f"STOPPED by the supervisor at t = {s['supervisor_stop_s']:.3f} s: {what} "
-                     f"(figures above cover the run until then)")
-        snap = sup.get("snapshot")
-        if snap:  # the model the commanded forces came from: a forged or broken one shows as such
-            lines.append(f"  dynamics in use: {snap_text(snap)}")
-        st = s.get("supervisor_stop_after_stall")
-        if st:
-            from experiments.metrics import STOP_AFTER_STALL_S
-
-            burst = (f"; {st['stalled_ms']:.0f} ms of stalls in the {1e3 * STOP_AFTER_STALL_S:.0f} ms before the stop"
-                     if st["stalls"] > 1 else "")
-            lines.append(f"  {stall_text(st)} (it ended at t = {st['t_s']:.3f} s{burst}): {st['why']}")
     st = s["staleness_ms"]
     lines.append(f"staleness ms: p50 {st['p50']:.2f}  p99 {st['p99']:.2f}  max {st['max']:.2f}")
     if s.get("wall_s") is not None and s.get("realtime_factor") is not None:
@@ -82,13 +113,19 @@ class Simulate:
 
         from ..main import emit_json
 
+        from ..progress import ProgressLine
+
         opts = RunOptions(**run_fields(args), staleness=args.staleness)
-        summary, _ = simulate(opts)
+        line = ProgressLine(opts.duration_s, "simulate ", enabled=None if not args.json else False)
+        summary, _ = simulate(opts, progress=line.update_from_view if line.enabled else None)
+        line.done()
         if args.json:
             emit_json(summary)
         else:
             print(summary_table(summary))
-        return 0
+        from experiments.exit_codes import EXIT_OK, EXIT_SUPERVISOR_STOP
+
+        return EXIT_SUPERVISOR_STOP if summary.get("supervisor_stop_s") is not None else EXIT_OK
 
 
 COMMANDS = [Simulate()]

@@ -101,12 +101,19 @@ class Launch:
 
         from ..main import emit_json
 
+        from ..progress import ProgressLine
+
         opts = launch_options(args)
-        summary = launch(opts)
-        if args.json:
-            emit_json(summary)
-        else:
-            print(launch_table(summary))
+        line = ProgressLine(opts.duration_s, "launch ", enabled=None if not args.json else False)
+
+        def show(summary):  # as soon as it is written, before the figures are drawn
+            line.done()
+            if args.json:
+                emit_json(summary)
+            else:
+                print(launch_table(summary), flush=True)
+
+        summary = launch(opts, on_summary=show, progress=line.update_from_telemetry if line.enabled else None)
         return summary.get("exit_code", 1)  # experiments.launch.EXIT_*: documented in docs/experiments.md
 
 
@@ -115,7 +122,7 @@ class Servo:
     help = "the servo process alone (normally started by spm launch)"
 
     def add_arguments(self, p):
-        from servo_loop.process import build_parser
+        from servo_loop.cli import build_parser
 
         build_parser(p)
 
@@ -130,7 +137,7 @@ class DynamicsServer:
     help = "the dynamics server process alone (normally started by spm launch)"
 
     def add_arguments(self, p):
-        from dynamics_server.process import build_parser
+        from dynamics_server.cli import build_parser
 
         build_parser(p)
 

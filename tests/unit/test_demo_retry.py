@@ -22,9 +22,12 @@ def _summary(n, stop_s=None, reason="leg soft limit", stalls=(), exit_codes=CLEA
 def _demo(summaries, attempts=3, monkeypatch=None):
     calls = []
 
-    def launch(opts):
+    def launch(opts, on_summary=None, progress=None):  # experiments.launch.launch's contract
         calls.append(opts)
-        return summaries[len(calls) - 1]
+        s = summaries[len(calls) - 1]
+        if on_summary is not None:
+            on_summary(s)
+        return s
 
     monkeypatch.setattr(system_cmds, "launch_table", lambda s: f"TABLE {s['run_dir']}")
     rc = Demo().run(argparse.Namespace(duration=10.0, attempts=attempts, drive="simulated", drive_option=[]),

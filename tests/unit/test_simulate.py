@@ -112,3 +112,30 @@ def test_spm_simulate_json_has_the_promised_keys(tmp_path):
     header = (run / "record.csv").read_text().splitlines()[0].split(",")
     csv = np.genfromtxt(run / "record.csv", delimiter=",", skip_header=1)
     assert rec.shape == csv.shape and rec.shape[1] == len(header) and rec.shape[0] == s["ticks"]
+
+
+def test_the_summary_gives_the_start_offset_the_steady_max_and_both_peak_forces():
+    s, cols = simulate(RunOptions(duration_s=1.0))
+    # trajectory (21) starts 2.61 mm above home, where the platform stands: the whole run's max z error
+    assert s["start_error"]["z_mm"] == pytest.approx(-2.611, abs=0.001)
+    assert s["max_error"]["z_mm"] == pytest.approx(2.611, abs=0.001)
+    assert s["max_error_steady"]["z_mm"] < 0.5 < s["max_error"]["z_mm"]  # after 0.1 s it is the controller's
+    assert all(s["max_error_steady"][k] <= s["max_error"][k] for k in s["max_error"])
+    # commanded (the start transient asks more than the drive has) and applied (limited to its peak)
+    assert s["drive_peak_force_n"] == 720.0
+    assert s["peak_force_n"] > 720.0 >= s["peak_force_applied_n"] > 600.0
+
+
+def test_a_supervisor_stop_exits_3_and_is_the_first_thing_said(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "spm_cli.main", "simulate", "--controller", "pid", "--disturbance",
+                        "base-motion"], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 3, p.stderr  # experiments.exit_codes.EXIT_SUPERVISOR_STOP
+    lines = p.stdout.splitlines()
+    assert lines[0].startswith("STOPPED by the supervisor at t = 3.929 s: leg soft limit (leg 4"), lines[:3]
+    assert lines[1] == "  dynamics in use: snapshot seq 1566 of server sim, 4.00 ms old (fresh)"
+    j = subprocess.run([sys.executable, "-m", "spm_cli.main", "simulate", "--controller", "pid", "--disturbance",
+                        "base-motion", "--json"], capture_output=True, text=True, timeout=600)
+    assert j.returncode == 3 and json.loads(j.stdout)["supervisor_stop_s"] == pytest.approx(3.929, abs=1e-3)
+    ok = subprocess.run([sys.executable, "-m", "spm_cli.main", "simulate", "--duration", "0.5"], capture_output=True,
+                        text=True, timeout=600)
+    assert ok.returncode == 0 and "STOPPED" not in ok.stdout
