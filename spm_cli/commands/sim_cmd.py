@@ -2,47 +2,22 @@
 
 from __future__ import annotations
 
+from experiments.run_text import breach_text, snap_text, stall_detail, stall_text  # noqa: F401 (demo: stall_text)
+
 from ..run_args import add_run_options, run_fields
-
-
-# what the supervisor's breach value is, by reason (servo_loop.supervisor)
-_BREACH_VALUE = {"leg soft limit": ("length", " m"), "leg speed": ("rate", " m/s"), "tracking error": ("error", " m"),
-                 "encoder jump": ("step", " m")}
-
-
-def stall_text(st: dict) -> str:
-    """``N ms after a M ms stall of this machine``, for a ``supervisor_stop_after_stall`` entry."""
-    return f"{st['stop_after_ms']:.0f} ms after a {st['ms']:.0f} ms stall of this machine"
-
-
-def snap_text(snap: dict) -> str:
-    """``snapshot seq N of server X, A ms old (status)``, for a supervisor stop's ``snapshot`` entry."""
-    if snap.get("seq") is None or snap.get("status") in ("none", "fallback"):
-        return f"{snap.get('status', 'none')} dynamics (no server snapshot)"
-    return (f"snapshot seq {snap['seq']} of server {snap.get('server_id') or '?'}, {snap['age_ms']:.2f} ms old "
-            f"({snap['status']})")
 
 
 def stopped_lines(s: dict) -> list[str]:
     """The STOPPED line of a run the supervisor stopped, with what preceded it (a stall) and the dynamics in use."""
-    lines = []
     sup = s.get("supervisor") or {}
-    what = sup.get("reason")
-    if sup.get("leg") is not None and sup.get("value") is not None:
-        name, unit = _BREACH_VALUE.get(what, ("value", ""))
-        what += f" (leg {sup['leg']}, {name} {sup['value']:.6g}{unit})"
-    lines.append(f"STOPPED by the supervisor at t = {s['supervisor_stop_s']:.3f} s: {what} "
-                 f"(the figures below cover the run until then)")
+    lines = [f"STOPPED by the supervisor at t = {s['supervisor_stop_s']:.3f} s: {breach_text(sup)} "
+             f"(the figures below cover the run until then)"]
     snap = sup.get("snapshot")
     if snap:  # the model the commanded forces came from: a forged or broken one shows as such
         lines.append(f"  dynamics in use: {snap_text(snap)}")
     st = s.get("supervisor_stop_after_stall")
     if st:
-        from experiments.metrics import STOP_AFTER_STALL_S
-
-        burst = (f"; {st['stalled_ms']:.0f} ms of stalls in the {1e3 * STOP_AFTER_STALL_S:.0f} ms before the stop"
-                 if st["stalls"] > 1 else "")
-        lines.append(f"  {stall_text(st)} (it ended at t = {st['t_s']:.3f} s{burst}): {st['why']}")
+        lines.append(f"  {stall_detail(st)}")
     return lines
 
 
