@@ -18,6 +18,15 @@ Directories it understands (``detect_kind``):
 * ``"study"``: written by ``spm study --out DIR`` (``study.json`` with ``cells``, ``draws.csv``,
   ``plots/study_*.png``: medians with their 95% intervals drawn as bands).
 
+A run's report reads from the top: how the run ended when not at its end (STOPPED by the
+supervisor with its reason, time and the dynamics in use; ENDED EARLY; INTERRUPTED; a process
+that FAILED), then the verdict (the paper's claims for the run's controller, each met or not
+with this run's figures, judged by ``experiments.study``'s one definition of each claim), then
+the figures, then the tables (headline numbers, launch timing, settings, all values). One tick
+count is shown, the loop's (the per-tick record's rows); when a supervisor stop cut the
+summary's numbers short the report says which first K of those N ticks they cover. No table
+row is a null: null keys are named once, below their table.
+
 For a run the paper's Figures 4-7 and the loop-timing / staleness / stage-time figures are
 taken from ``DIR/plots/`` when they are there and drawn into it (``experiments.plots``) from
 the per-tick record when they are not (or always, with ``replot=True``). For a sweep every
@@ -63,6 +72,7 @@ figure { margin: 1em 0 2em; }
 figure img { max-width: 100%; border: 1px solid #ccc; }
 figcaption { font-size: .9em; color: #333; margin-top: .3em; }
 p.note { color: #8a4b00; background: #fff5e6; border-left: 3px solid #e0a040; padding: .3em .6em; }
+p.alert { color: #5c0000; background: #fde8e8; border-left: 5px solid #c00000; padding: .5em .8em; font-size: 1.05em; }
 code { background: #f3f3f3; padding: 0 .2em; }
 details { margin: .8em 0; }
 summary { cursor: pointer; font-weight: 600; }
@@ -213,7 +223,8 @@ def _cell(key: str, v) -> str:
 # ---------------------------------------------------------------------------------------------
 # The document: a list of blocks, rendered to HTML and to Markdown
 #
-#   ("h", level, text) | ("p", text) | ("note", text) | ("table", headers, rows, numeric_cols)
+#   ("h", level, text) | ("p", text) | ("note", text) | ("alert", heading, text)
+#   | ("table", headers, rows, numeric_cols)
 #   | ("figure", path, caption) | ("details", title, blocks)
 
 
@@ -247,6 +258,8 @@ def _html_blocks(blocks) -> list[str]:
             out.append(f"<p>{e(b[1])}</p>")
         elif kind == "note":
             out.append(f'<p class="note">{e(b[1])}</p>')
+        elif kind == "alert":  # how the run ended, when not at its end: first, before anything else
+            out.append(f'<p class="alert"><strong>{e(b[1])}</strong> {e(b[2])}</p>')
         elif kind == "table":
             _, headers, rows, numeric = b
             out.append('<div class="scroll"><table>')
@@ -295,6 +308,8 @@ def _md_blocks(blocks, md_dir: Path, depth: int) -> list[str]:
             out += [b[1], ""]
         elif kind == "note":
             out += [f"> **Note:** {b[1]}", ""]
+        elif kind == "alert":
+            out += [f"> **{b[1]}** {b[2]}", ""]
         elif kind == "table":
             _, headers, rows, numeric = b
             out.append("| " + " | ".join(_md_cell(h) for h in headers) + " |")
@@ -400,39 +415,334 @@ def _load_cols(d: Path):
     return cols, None
 
 
+def _kv_blocks(d, headers=("key", "value"), empty="(none recorded)") -> list:
+    """A flattened JSON object as a key/value table without rows of nulls; the null keys named in one line."""
+    rows = flatten(d)
+    shown = [r for r in rows if r[1] != "null"]
+    nulls = [k for k, v in rows if v == "null"]
+    out = [_table(list(headers), shown or [[empty, ""]])]
+    if nulls:
+        out.append(("p", "Not set (null): " + ", ".join(nulls) + "."))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# The verdict: the paper's claims, judged on this run by experiments.study's one definition of each
+
+MET, NOT_MET, NOT_APPLICABLE = "met", "NOT MET", "not applicable"
+SINGLE_RUN = "not judged in a single run"
+_CONTROLLER_NAMES = {"enhanced": "enhanced SMC", "conventional": "conventional SMC",
+                     "pid": "PID with gravity feed-forward"}
+START_OFFSET_MM = 0.5  # a command that starts this far (or more) from where the platform stands is explained
+START_OFFSET_DEG = 0.05
+_AXES = (("x_mm", "x", "mm", ".3f"), ("y_mm", "y", "mm", ".3f"), ("z_mm", "z", "mm", ".3f"),
+         ("alpha_deg", "α", "deg", ".4f"), ("beta_deg", "β", "deg", ".4f"), ("gamma_deg", "γ", "deg", ".4f"))
+
+
+def claims_row(summary: dict) -> dict | None:
+    """The run's summary as the per-draw row ``experiments.study.draw_claims`` judges.
+
+    Parameters
+    ----------
+    summary : dict
+        A run's ``summary.json`` (``spm simulate`` or ``spm launch``).
+
+    Returns
+    -------
+    dict or None
+        The keys a sweep row gives the claims (``max_abs_s`` in m/s, ``rms_x_mm``, ``rms_y_mm``,
+        ``estimate_x_corr``, ``estimate_y_corr``, ``saturated_frac_steady``, ``supervisor_stop_s``);
+        None when the run has no controlled tick to judge (no ``max_abs_s``).
+    """
+    if _num(summary.get("max_abs_s")) is None:
+        return None
+    rms = summary.get("rms_error") if isinstance(summary.get("rms_error"), dict) else {}
+    de = summary.get("disturbance_estimate") if isinstance(summary.get("disturbance_estimate"), dict) else {}
+    return {"max_abs_s": float(summary["max_abs_s"]), "rms_x_mm": rms.get("x_mm"), "rms_y_mm": rms.get("y_mm"),
+            "estimate_x_corr": de.get("x_corr"), "estimate_y_corr": de.get("y_corr"),
+            "saturated_frac_steady": summary.get("saturated_frac_steady"),
+            "supervisor_stop_s": summary.get("supervisor_stop_s")}
+
+
+def _claim_figures(name: str, s: dict) -> str:
+    """This run's figures a claim is judged by, as one phrase."""
+    from . import metrics
+    from .study import CORR_MIN, S0_MPS
+
+    if name in ("inside_boundary_layer", "leaves_boundary_layer"):
+        mas = _num(s.get("max_abs_s"))
+        return (f"max |s| {fmt(mas, '.4f', 'm/s')} = {fmt(None if mas is None else mas / S0_MPS, '.2f')} × s0 "
+                f"(s0 = {S0_MPS:g} m/s, any leg); outside the layer on {fmt_pct(s.get('frac_outside_boundary'), 2)} "
+                "of ticks")
+    if name == "smaller_rms_xy":
+        rms = s.get("rms_error") if isinstance(s.get("rms_error"), dict) else {}
+        return (f"RMS x {fmt(rms.get('x_mm'), '.3f', 'mm')}, y {fmt(rms.get('y_mm'), '.3f', 'mm')}: the claim compares "
+                "them with the conventional SMC's under the same conditions, which a single run does not have (run "
+                "spm simulate --controller conventional with the same options, or spm study)")
+    if name == "estimate_tracks_disturbance":
+        de = s.get("disturbance_estimate") if isinstance(s.get("disturbance_estimate"), dict) else {}
+        if _num(de.get("x_corr")) is None or _num(de.get("y_corr")) is None:
+            return (f"no estimate to judge over t ≥ {metrics.ESTIMATE_FROM_S:g} s (the run ends by then, or its "
+                    "disturbance is none or constant)")
+        return (f"correlation with the applied force over t ≥ {metrics.ESTIMATE_FROM_S:g} s: x "
+                f"{fmt(de.get('x_corr'), '.3f')}, y {fmt(de.get('y_corr'), '.3f')} (≥ {CORR_MIN:g} needed in each)")
+    if name == "no_saturation_after_start":
+        stop = _num(s.get("supervisor_stop_s"))
+        return (f"force-limited on {fmt_pct(s.get('saturated_frac_steady'), 3)} of the ticks at t ≥ "
+                f"{metrics.STEADY_FROM_S:g} s; "
+                + (f"the supervisor stopped the platform at t = {stop:.3f} s" if stop is not None
+                   else "no supervisor stop"))
+    return ""
+
+
+def run_verdict(summary: dict) -> dict:
+    """The paper's claims for this run's controller, each met or not, with this run's figures.
+
+    The claims, their definitions and their judgement are ``experiments.study``'s (``CLAIMS``,
+    ``CLAIMS_OF``, ``draw_claims``), the ones ``spm study`` counts over many draws.
+    ``smaller_rms_xy`` compares the enhanced SMC with the conventional SMC under the same
+    conditions; a single run has no such pair, so it is ``"not judged in a single run"``.
+
+    Parameters
+    ----------
+    summary : dict
+        A run's ``summary.json``.
+
+    Returns
+    -------
+    dict
+        ``controller``; ``claims``: a list of ``{"claim", "definition", "status", "this_run"}``,
+        ``status`` one of ``"met"``, ``"NOT MET"``, ``"not applicable"`` (the claim's figure does
+        not exist in this run), ``"not judged in a single run"``; ``met`` and ``not_met``: counts;
+        ``judged``: False when the run has no controlled tick (nothing to judge).
+    """
+    from .study import CLAIMS, CLAIMS_OF, draw_claims
+
+    ctl = str(summary.get("controller"))
+    names = CLAIMS_OF.get(ctl, ())
+    row = claims_row(summary)
+    judged = draw_claims(row, ctl, None) if row is not None and names else {}
+    out = []
+    for n in names:
+        if n == "smaller_rms_xy":
+            status = SINGLE_RUN
+        elif judged.get(n) is None:
+            status = NOT_APPLICABLE
+        else:
+            status = MET if judged[n] else NOT_MET
+        out.append({"claim": n, "definition": CLAIMS[n], "status": status, "this_run": _claim_figures(n, summary)})
+    return {"controller": ctl, "claims": out, "judged": row is not None,
+            "met": sum(c["status"] == MET for c in out), "not_met": sum(c["status"] == NOT_MET for c in out)}
+
+
+def _verdict_blocks(summary: dict, kind: str, stopped_cut: str | None) -> list:
+    v = run_verdict(summary)
+    ctl = v["controller"]
+    name = _CONTROLLER_NAMES.get(ctl, ctl)
+    blocks: list = [("h", 2, "Verdict: the paper's claims on this run")]
+    if not v["claims"]:
+        blocks.append(("p", f"The paper makes no claim about a controller named {ctl!r}."))
+        return blocks
+    if not v["judged"]:
+        blocks.append(("p", f"Nothing to judge: the run has no controlled tick ({summary.get('error', 'no max |s|')})."))
+        return blocks
+    n_judged = v["met"] + v["not_met"]
+    other = [c for c in v["claims"] if c["status"] not in (MET, NOT_MET)]
+    text = (f"{name}: {v['met']} of {n_judged} claim{'s' if n_judged != 1 else ''} met"
+            + (f" (not met: {', '.join(c['claim'] for c in v['claims'] if c['status'] == NOT_MET)})"
+               if v["not_met"] else "")
+            + "".join(f"; {c['claim']}: {c['status']}" for c in other) + ".")
+    if ctl == "pid":
+        text += (" The paper's controllers are the two sliding mode controllers; of its claims only the one made of "
+                 "every controller applies to PID.")
+    k = _num(summary.get("ticks"))
+    if stopped_cut and k is not None:
+        text += f" Judged on the {int(k)} ticks until the supervisor's stop."
+    if kind == "launch":
+        st = summary.get("stalls") if isinstance(summary.get("stalls"), dict) else {}
+        if _num(st.get("count")):
+            text += (f" On two processes the figures include what this machine's {fmt(st.get('count'), '.0f')} "
+                     f"stalls over 5 ms did (longest {fmt(st.get('longest_ms'), '.1f', 'ms')}): a stall holds the "
+                     "last force.")
+    blocks.append(("p", text))
+    blocks.append(_table(["claim", "the paper's claim, as judged here (experiments/study.py)", "this run", "verdict"],
+                         [[c["claim"], c["definition"], c["this_run"], c["status"]] for c in v["claims"]]))
+    return blocks
+
+
+# ---------------------------------------------------------------------------------------------
+# How the run ended, first
+
+
+def _end_statements(summary: dict, kind: str, n_ticks: int | None, t_end: float | None) -> tuple[list, str | None]:
+    """``([("alert", heading, text), ...], cut)``: STOPPED / ENDED EARLY / INTERRUPTED / FAILED statements.
+
+    ``cut`` is the sentence saying which ticks the numbers cover when a stop cut them short.
+    """
+    from .exit_codes import EXIT_FAILED, EXIT_INTERRUPTED
+    from .run_text import breach_text, snap_text, stall_detail
+
+    s = summary
+    out = []
+    cut = None
+    code = s.get("exit_code")
+    code_text = f" Exit code {code}." if code is not None else ""
+    if s.get("error") and _num(s.get("max_abs_s")) is None:
+        out.append(("alert", "NO RESULT", f"{s['error']}.{code_text}"))
+    stop = _num(s.get("supervisor_stop_s"))
+    if stop is not None:
+        sup = s.get("supervisor") if isinstance(s.get("supervisor"), dict) else {}
+        text = f"at t = {stop:.3f} s: {breach_text(sup) if sup else s.get('stopped_reason', NA)}."
+        snap = sup.get("snapshot")
+        if isinstance(snap, dict) and snap:
+            text += f" Dynamics in use: {snap_text(snap)}."
+        st = s.get("supervisor_stop_after_stall")
+        if isinstance(st, dict) and st:
+            text += f" It came {stall_detail(st)}."
+        k = _num(s.get("ticks"))
+        if k is not None:
+            k = int(k)
+            if n_ticks is not None and n_ticks > k:
+                cut = (f"The numbers of this report (the verdict and the tables) cover the first {k} of the {n_ticks} "
+                       f"ticks, until the stop; the plots show all {n_ticks}, the last {n_ticks - k} after it, as "
+                       "the drive stopped the platform.")
+            else:
+                cut = f"The numbers of this report cover the {k} ticks until the stop."
+            text += " " + cut
+        out.append(("alert", "STOPPED by the supervisor", text + (code_text if kind == "launch" else
+                                                                  " spm simulate exits with code 3 for it.")))
+    early = s.get("ended_early")
+    if isinstance(early, dict) and early:
+        procs = early.get("processes") if isinstance(early.get("processes"), dict) else {
+            early.get("process"): early.get("why")}
+        when = f" at t = {t_end:.3f} s" if t_end is not None else ""
+        out.append(("alert", "ENDED EARLY", f"the run ended{when}, before its end: "
+                    + "; ".join(f"the {p} ended it: {why}" for p, why in procs.items()) + "." + code_text))
+    sig = s.get("interrupted_by")
+    if sig:
+        when = f" at t = {t_end:.3f} s" if t_end is not None else ""
+        out.append(("alert", "INTERRUPTED", f"by {sig} to the launcher (the user's stop){when}"
+                    + ("; every process stopped cleanly." if code == EXIT_INTERRUPTED else ".") + code_text))
+    if code == EXIT_FAILED and not sig:
+        codes = s.get("exit_codes") if isinstance(s.get("exit_codes"), dict) else {}
+        left = s.get("left_running") or []
+        out.append(("alert", "A PROCESS FAILED", "exit codes " + ", ".join(f"{p} {c}" for p, c in codes.items())
+                    + (f"; left running: {', '.join(map(str, left))}" if left else "") + "." + code_text))
+    return out, cut
+
+
+# ---------------------------------------------------------------------------------------------
+# The tables
+
+
 def _error_table(summary: dict) -> tuple:
-    axes = (("x_mm", ".3f"), ("y_mm", ".3f"), ("z_mm", ".3f"), ("alpha_deg", ".4f"), ("beta_deg", ".4f"),
-            ("gamma_deg", ".4f"))
     headers = ["error", "x (mm)", "y (mm)", "z (mm)", "α (deg)", "β (deg)", "γ (deg)"]
     rows = []
-    for key, label in (("rms_error", "RMS"), ("max_error", "max |e|")):
+    for key, label in (("rms_error", "RMS"), ("max_error", "max |e|"),
+                       ("max_error_steady", "max |e| after the first 0.1 s"),
+                       ("start_error", "at t = 0 (the command's start offset)")):
         e = summary.get(key) if isinstance(summary.get(key), dict) else {}
-        rows.append([label] + [fmt(e.get(a), spec) for a, spec in axes])
+        if all(_num(e.get(a)) is None for a, *_ in _AXES):
+            continue  # no row of nulls: an older summary without the key
+        rows.append([label] + [fmt(e.get(a), spec) for a, _, _, spec in _AXES])
     return _table(headers, rows, numeric=range(1, 7))
 
 
-def _headline_rows(summary: dict, s0: float, kind: str) -> list[list[str]]:
+def start_offset_text(summary: dict) -> str | None:
+    """Why the max error of an axis is large when the command starts away from where the platform stands.
+
+    Trajectory (21) starts 2.61 mm above home (``z(0) = 0.02 sin(pi/24)`` m) while the platform
+    stands at home, so the whole run's max z error is that offset at t = 0; ``max_error_steady``
+    (t >= 0.1 s) is given beside it.
+
+    Parameters
+    ----------
+    summary : dict
+        A run's summary with ``start_error``, ``max_error`` and ``max_error_steady`` (mm, deg).
+
+    Returns
+    -------
+    str or None
+        One paragraph, or None when every start offset is below 0.5 mm and 0.05 deg (or the keys are missing).
+    """
+    start = summary.get("start_error") if isinstance(summary.get("start_error"), dict) else {}
+    mx = summary.get("max_error") if isinstance(summary.get("max_error"), dict) else {}
+    steady = summary.get("max_error_steady") if isinstance(summary.get("max_error_steady"), dict) else {}
+    parts = []
+    for key, label, unit, spec in _AXES:
+        e0 = _num(start.get(key))
+        if e0 is None or abs(e0) < (START_OFFSET_MM if unit == "mm" else START_OFFSET_DEG):
+            continue
+        m = _num(mx.get(key))
+        is_max = m is not None and abs(abs(e0) - m) <= 1e-9 * max(1.0, m)
+        later = _num(steady.get(key))
+        after = f"; after the first 0.1 s the max {label} error is {format(later, spec)} {unit}" if later is not None \
+            else ""
+        if summary.get("trajectory") == "paper" and key == "z_mm":
+            parts.append(f"The max z error{'' if m is None else f', {m:.3f} mm,'} "
+                         f"{'is' if is_max else 'includes'} the command's start: trajectory (21) starts "
+                         f"{-e0:.2f} mm above home (z(0) = 0.02·sin(π/24) m) while the platform stands at home, so "
+                         f"the z error is {e0:.3f} mm at t = 0{after}.")
+        else:
+            parts.append(f"The command starts {format(-e0, '+' + spec)} {unit} in {label} away from where the "
+                         f"platform stands (the error is {format(e0, spec)} {unit} at t = 0): the max {label} error "
+                         f"{'is that offset' if is_max else 'includes it'}{after}.")
+    return " ".join(parts) or None
+
+
+def _rows(pairs) -> list[list[str]]:
+    """``[label, text]`` rows, leaving out those whose text is None (no rows of nulls)."""
+    return [[label, text] for label, text in pairs if text is not None]
+
+
+def _opt_triplet(d, spec: str, unit: str) -> str | None:
+    """``p50 / p99 / max`` of a percentile dict; None if it is missing or holds none of them."""
+    if not isinstance(d, dict) or all(_num(d.get(k)) is None for k in ("p50", "p99", "max")):
+        return None
+    return _triplet(d, spec, unit)
+
+
+def _opt(v, spec: str = ".3f", unit: str = "") -> str | None:
+    return None if _num(v) is None else fmt(v, spec, unit)
+
+
+def _headline_rows(summary: dict, s0: float, kind: str, options: dict, n_ticks: int | None) -> list[list[str]]:
     from . import metrics
 
     s = summary
-    rows = [
-        ["controller", str(s.get("controller", NA))],
-        ["trajectory", str(s.get("trajectory", NA))],
-        ["disturbance", str(s.get("disturbance", NA))],
-        ["staleness model", str(s.get("staleness_model", NA))],
-        ["duration", fmt(s.get("duration_s"), ".3f", "s")],
-        ["ticks", fmt(s.get("ticks"), ".0f")],
-    ]
+    stop = _num(s.get("supervisor_stop_s"))
+    asked = _num(options.get("duration_s"))
+    dur = _num(s.get("duration_s"))
+    dur_text = None if dur is None else (
+        fmt(dur, ".3f", "s") + (f" (until the stop; {asked:g} s asked)" if stop is not None and asked is not None
+                                else " (until the stop)" if stop is not None else ""))
+    k = _num(s.get("ticks"))
+    n = n_ticks if n_ticks is not None else (None if k is None else int(k))
+    tick_text = None if n is None else (
+        f"{n}" + (f" (the numbers cover the first {int(k)}, until the stop)" if stop is not None and k is not None
+                  and int(k) < n else ""))
     mas = _num(s.get("max_abs_s"))
-    rows.append(["max |s| (any leg)", fmt(mas, ".4f", "m/s")
-                 + (f" ({mas / s0:.2f} × s0, s0 = {s0:g} m/s)" if mas is not None else "")])
-    rows.append(["ticks outside the boundary layer ±s0 (any leg)", fmt_pct(s.get("frac_outside_boundary"), 2)])
-    rows.append(["peak force (any leg)", fmt(s.get("peak_force_n"), ".1f", "N") + f" (drive peak {PEAK_FORCE_N:g} N)"])
-    rows.append(["ticks force-limited", fmt_pct(s.get("saturated_frac"), 3)])
-    rows.append([f"chattering index (RMS above {metrics.CHATTER_CUTOFF_HZ:g} Hz, worst leg)",
-                 fmt(s.get("chattering_index_n"), ".2f", "N")
-                 + (f"; after {metrics.STEADY_FROM_S:g} s: {fmt(s.get('chattering_index_steady_n'), '.2f', 'N')}"
-                    if "chattering_index_steady_n" in s else "")])
+    peak = _num(s.get("drive_peak_force_n")) or PEAK_FORCE_N
+    rows = _rows([
+        ("controller", _value_text(s["controller"]) if s.get("controller") is not None else None),
+        ("trajectory", _value_text(s["trajectory"]) if s.get("trajectory") is not None else None),
+        ("disturbance", _value_text(s["disturbance"]) if s.get("disturbance") is not None else None),
+        ("staleness model", _value_text(s["staleness_model"]) if s.get("staleness_model") is not None else None),
+        ("duration", dur_text),
+        ("ticks", tick_text),
+        ("max |s| (any leg)", None if mas is None else f"{mas:.4f} m/s ({mas / s0:.2f} × s0, s0 = {s0:g} m/s)"),
+        ("ticks outside the boundary layer ±s0 (any leg)", None if _num(s.get("frac_outside_boundary")) is None
+         else fmt_pct(s.get("frac_outside_boundary"), 2)),
+        ("peak force commanded (any leg)", _opt(s.get("peak_force_n"), ".1f", "N")),
+        (f"peak force applied (each command limited to the drive's {peak:g} N peak)",
+         _opt(s.get("peak_force_applied_n"), ".1f", "N")),
+        ("ticks force-limited: whole run / after the first 0.1 s", None if _num(s.get("saturated_frac")) is None
+         else f"{fmt_pct(s.get('saturated_frac'), 3)} / {fmt_pct(s.get('saturated_frac_steady'), 3)}"),
+        (f"chattering index (RMS above {metrics.CHATTER_CUTOFF_HZ:g} Hz, worst leg)",
+         None if _num(s.get("chattering_index_n")) is None else fmt(s.get("chattering_index_n"), ".2f", "N")
+         + (f"; after {metrics.STEADY_FROM_S:g} s: {fmt(s.get('chattering_index_steady_n'), '.2f', 'N')}"
+            if _num(s.get("chattering_index_steady_n")) is not None else "")),
+    ])
     de = s.get("disturbance_estimate")
     if isinstance(de, dict) and all(_num(v) is None for v in de.values()):
         rows.append(["disturbance estimate vs applied", f"{NA} (not computed: the window from "
@@ -442,47 +752,49 @@ def _headline_rows(summary: dict, s0: float, kind: str) -> list[list[str]]:
                      f"{fmt(de.get('x_corr'), '.3f')} / {fmt(de.get('y_corr'), '.3f')}"])
         rows.append(["disturbance estimate: relative RMS error x / y",
                      f"{fmt(de.get('x_rel_rms'), '.3f')} / {fmt(de.get('y_rel_rms'), '.3f')}"])
-    else:
+    elif s.get("controller") is not None:
         rows.append(["disturbance estimate", f"{NA} (only the enhanced SMC estimates it)"])
-    rows.append(["staleness of the dynamics snapshot p50 / p99 / max", _triplet(s.get("staleness_ms"), ".2f", "ms")])
+    rows += _rows([("staleness of the dynamics snapshot p50 / p99 / max",
+                    _opt_triplet(s.get("staleness_ms"), ".2f", "ms"))])
     if kind == "simulate":
-        for key, label, spec, unit in (("deadline_misses", "deadline misses", ".0f", ""),
-                                       ("snapshots_used", "snapshots used", ".0f", ""),
-                                       ("over_travel_events", "over-travel events", ".0f", ""),
-                                       ("wall_s", "wall time", ".2f", "s"),
-                                       ("realtime_factor", "faster than real time", ".1f", "×")):
-            if key in s:
-                rows.append([label, fmt(s.get(key), spec, unit)])
+        rows += _rows([(label, _opt(s.get(key), spec, unit)) for key, label, spec, unit in (
+            ("deadline_misses", "deadline misses", ".0f", ""), ("snapshots_used", "snapshots used", ".0f", ""),
+            ("over_travel_events", "over-travel events", ".0f", ""), ("wall_s", "wall time", ".2f", "s"),
+            ("realtime_factor", "faster than real time", ".1f", "×"))])
         if isinstance(s.get("link"), dict):
-            rows.append(["simulated link", ", ".join(f"{k} {_value_text(v)}" for k, v in s["link"].items())])
+            rows.append(["simulated link", ", ".join(f"{k} {_value_text(v)}" for k, v in s["link"].items()
+                                                     if v is not None)])
     return rows
 
 
 def _launch_rows(summary: dict) -> list[list[str]]:
     s = summary
     loop = s.get("loop") if isinstance(s.get("loop"), dict) else {}
-    rows = [
-        ["tick period p50 / p99 / max", _triplet(loop.get("period_us"), ".1f", "µs")],
-        ["wake-up latency p50 / p99 / max", _triplet(loop.get("wake_latency_us"), ".1f", "µs")],
-        ["deadline misses", fmt(loop.get("deadline_misses", s.get("deadline_misses")), ".0f")
-         + (f" of {fmt(loop.get('ticks'), '.0f')} ticks" if _num(loop.get("ticks")) is not None else "")],
-        ["overruns", fmt(loop.get("overruns"), ".0f")],
-        ["tick compute p50 / p99 / max", _triplet(loop.get("tick_compute_us"), ".1f", "µs")],
-        ["drive prepare (plant, in the wait) p50 / p99 / max", _triplet(loop.get("drive_prepare_us"), ".1f", "µs")],
-        ["snapshot transport p50 / p99 / max", _triplet(s.get("transport_us"), ".1f", "µs")],
-        ["dynamics compute p50 / p99 / max", _triplet(s.get("dynamics_compute_us"), ".1f", "µs")],
-    ]
-    if "dynamics_cycle_us" in s:
-        rows.append(["dynamics server cycle p50 / p99 / max", _triplet(s.get("dynamics_cycle_us"), ".1f", "µs")])
-    st = s.get("stalls") if isinstance(s.get("stalls"), dict) else {}
-    rows.append(["stalls (count, longest)", f"{fmt(st.get('count'), '.0f')}, {fmt(st.get('longest_ms'), '.2f', 'ms')}"])
-    be = s.get("boundary_exits")
-    if isinstance(be, dict):
-        rows.append(["boundary-layer exits: ticks outside / not near a stall",
-                     f"{fmt(be.get('ticks_outside'), '.0f')} / {fmt(be.get('not_near_stall'), '.0f')}"
-                     + (f" (window {fmt(be.get('window_ms'), 'g')} ms after a stall)" if "window_ms" in be else "")])
-    else:
-        rows.append(["boundary-layer exits", NA])
+    ph = s.get("phases_s") if isinstance(s.get("phases_s"), dict) else {}
+    misses = loop.get("deadline_misses", s.get("deadline_misses"))
+    st = s.get("stalls") if isinstance(s.get("stalls"), dict) else None
+    be = s.get("boundary_exits") if isinstance(s.get("boundary_exits"), dict) else None
+    rows = _rows([
+        ("start-up: launch to both processes ready", _opt(ph.get("startup"), ".1f", "s")),
+        ("run: start command to the servo's last tick", _opt(ph.get("run"), ".2f", "s")),
+        ("summary: last tick to the summary written", _opt(ph.get("summary"), ".2f", "s")),
+        ("figures drawn in", _opt(ph.get("figures"), ".1f", "s")),
+        ("tick period p50 / p99 / max", _opt_triplet(loop.get("period_us"), ".1f", "µs")),
+        ("wake-up latency p50 / p99 / max", _opt_triplet(loop.get("wake_latency_us"), ".1f", "µs")),
+        ("deadline misses", None if _num(misses) is None else fmt(misses, ".0f")
+         + (f" of {fmt(loop.get('ticks'), '.0f')} ticks" if _num(loop.get("ticks")) is not None else "")),
+        ("overruns", _opt(loop.get("overruns"), ".0f")),
+        ("tick compute p50 / p99 / max", _opt_triplet(loop.get("tick_compute_us"), ".1f", "µs")),
+        ("drive prepare (plant, in the wait) p50 / p99 / max", _opt_triplet(loop.get("drive_prepare_us"), ".1f", "µs")),
+        ("snapshot transport p50 / p99 / max", _opt_triplet(s.get("transport_us"), ".1f", "µs")),
+        ("dynamics compute p50 / p99 / max", _opt_triplet(s.get("dynamics_compute_us"), ".1f", "µs")),
+        ("dynamics server cycle p50 / p99 / max", _opt_triplet(s.get("dynamics_cycle_us"), ".1f", "µs")),
+        ("stalls over 5 ms (count, longest)", None if st is None else
+         f"{fmt(st.get('count'), '.0f')}, {fmt(st.get('longest_ms'), '.2f', 'ms')}"),
+        ("boundary-layer exits: ticks outside / not near a stall", None if be is None else
+         f"{fmt(be.get('ticks_outside'), '.0f')} / {fmt(be.get('not_near_stall'), '.0f')}"
+         + (f" (window {fmt(be.get('window_ms'), 'g')} ms after a stall)" if "window_ms" in be else "")),
+    ])
     sn = s.get("snapshots")
     if isinstance(sn, dict):
         rej = sn.get("rejected")
@@ -491,18 +803,21 @@ def _launch_rows(summary: dict) -> list[list[str]]:
         rows.append(["snapshots published / used; rejected",
                      f"{fmt(sn.get('published'), '.0f')} / {fmt(sn.get('used'), '.0f')}; {rej_txt}"])
     rt = s.get("rt")
-    rows.append(["real-time scheduling", _value_text(rt.get("enabled")) if isinstance(rt, dict) else _value_text(rt)])
+    rt_on = rt.get("enabled") if isinstance(rt, dict) else rt
     ec = s.get("exit_codes")
-    rows.append(["exit codes", ", ".join(f"{k} {_value_text(v)}" for k, v in ec.items())
-                 if isinstance(ec, dict) else _value_text(ec)])
-    for key, label in (("servo_exit_reason", "servo exit reason"), ("interrupted_by", "interrupted by"),
-                       ("left_running", "processes left running")):
-        if key in s:
-            rows.append([label, _value_text(s.get(key))])
+    rows += _rows([
+        ("real-time scheduling", None if rt_on is None else _value_text(rt_on)),
+        ("exit codes", ", ".join(f"{k} {_value_text(v)}" for k, v in ec.items()) if isinstance(ec, dict) else None),
+        ("spm launch exit code", None if s.get("exit_code") is None else _value_text(s.get("exit_code"))),
+        ("servo exit reason", None if s.get("servo_exit_reason") is None else _value_text(s["servo_exit_reason"])),
+        ("interrupted by", None if not s.get("interrupted_by") else _value_text(s["interrupted_by"])),
+        ("processes left running", None if "left_running" not in s else (
+            ", ".join(map(str, s["left_running"])) if s["left_running"] else "none")),
+    ])
     return rows
 
 
-def _captions(summary: dict, s0: float, kind: str) -> dict:
+def _captions(summary: dict, s0: float, kind: str, cut: str | None) -> dict:
     from . import metrics
 
     s = summary
@@ -519,23 +834,30 @@ def _captions(summary: dict, s0: float, kind: str) -> dict:
            f"y {fmt(de.get('y_rel_rms'), '.3f')}.") if de and any(_num(v) is not None for v in de.values()) else ""
     virtual = (" In spm simulate the clock is virtual: the period is exactly 1 ms and the wake-up latency zero "
                "by construction; only the stage times are measured.") if kind == "simulate" else ""
+    start = start_offset_text(s)
+    peak = _num(s.get("drive_peak_force_n")) or PEAK_FORCE_N
+    applied = _num(s.get("peak_force_applied_n"))
+    after_stop = (" The numbers in these captions end at the supervisor's stop; the plots run past it (see STOPPED "
+                  "above).") if cut else ""
     return {
         "fig4_tracking_errors.png":
             "Fig. 4 of the paper: tracking errors (true pose − command) in the six operating coordinates x, y, z "
             "(mm) and α, β, γ (deg), with the command in grey on the right-hand scale. The paper claims the "
             "enhanced SMC's errors are clearly smaller than the conventional SMC's."
             + (f" This run ({ctl}): RMS x {fmt(rms.get('x_mm'), '.3f')} mm, y {fmt(rms.get('y_mm'), '.3f')} mm, "
-               f"z {fmt(rms.get('z_mm'), '.3f')} mm." if rms else ""),
+               f"z {fmt(rms.get('z_mm'), '.3f')} mm." if rms else "") + (f" {start}" if start else "") + after_stop,
         "fig5_sliding_functions.png":
             f"Fig. 5: the sliding function s of leg 1 against the boundary layer ±s0 (s0 = {s0:g} m/s, grey band). "
             "The paper claims the enhanced SMC's s stays inside ±s0 for the whole run, while the conventional "
             "SMC's often leaves it." + inside,
         "fig6_control_forces.png":
-            f"Fig. 6: the commanded force u of leg 1, with the drive's {PEAK_FORCE_N:g} N peak drawn when the force "
+            f"Fig. 6: the commanded force u of leg 1, with the drive's {peak:g} N peak drawn when the force "
             "comes near it; crosses mark force-limited ticks. The paper claims no chattering for either "
-            f"controller. This run: peak force {fmt(s.get('peak_force_n'), '.1f', 'N')} (any leg), chattering "
-            f"index {fmt(s.get('chattering_index_n'), '.2f', 'N')} RMS above {metrics.CHATTER_CUTOFF_HZ:g} Hz, "
-            f"force-limited on {fmt_pct(s.get('saturated_frac'), 3)} of ticks.",
+            f"controller. This run: peak commanded force {fmt(s.get('peak_force_n'), '.1f', 'N')} (any leg)"
+            + (f", applied at most {applied:.1f} N (the drive limits each command to its {peak:g} N peak)"
+               if applied is not None else "")
+            + f"; chattering index {fmt(s.get('chattering_index_n'), '.2f', 'N')} RMS above "
+            f"{metrics.CHATTER_CUTOFF_HZ:g} Hz; force-limited on {fmt_pct(s.get('saturated_frac'), 3)} of ticks.",
         "fig7_disturbance.png":
             "Fig. 7: the horizontal force the disturbance applies at the centroid (eq. 22; solid black) and the "
             "enhanced SMC's estimate ŵ (dashed). The paper claims the estimate tracks the applied d_x, d_y: "
@@ -571,47 +893,61 @@ def _run_report(d: Path, kind: str, replot: bool):
     cols, rec_note = _load_cols(d)
     figures, fig_notes = run_figures(d, kind, summary, options, cols, replot)
 
+    # one tick count: the loop's (the per-tick record's rows; the launch summary's loop.ticks)
+    loop = summary.get("loop") if isinstance(summary.get("loop"), dict) else {}
+    n_ticks = None
+    t_end = None
+    if cols is not None and cols.get("t_s") is not None and len(cols["t_s"]) > 0:
+        n_ticks = int(len(cols["t_s"]))
+        t_end = float(cols["t_s"][-1])
+    elif _num(loop.get("ticks")) is not None:
+        n_ticks = int(loop["ticks"])
+
     title = f"{_RUN_KINDS[kind]}: {d.resolve()}"
     blocks: list = []
-    ticks = len(cols["t_s"]) if cols is not None and "t_s" in cols else None
-    blocks.append(("p", f"Report of the directory {d.resolve()} ({_RUN_KINDS[kind]}"
-                        + (f", {ticks} ticks in the per-tick record" if ticks is not None else "") + "). "
-                        "Numbers come from summary.json; figures from plots/ (drawn from the record when missing)."))
-    for n in ([rec_note] if rec_note else []) + fig_notes:
-        blocks.append(("note", n))
-
-    blocks.append(("h", 2, "Headline numbers"))
-    blocks.append(("h", 3, "Tracking errors (true pose − command)"))
-    blocks.append(_error_table(summary))
-    blocks.append(("h", 3, "Sliding function, forces, disturbance estimate, staleness"))
-    blocks.append(_table(["quantity", "value"], _headline_rows(summary, s0, kind)))
-    if kind == "launch":
-        blocks.append(("h", 3, "Two-process timing"))
-        blocks.append(_table(["quantity", "value"], _launch_rows(summary)))
-
-    blocks.append(("h", 2, "Settings"))
-    blocks.append(("p", f"The options that produced this run ({'launch.json' if kind == 'launch' else 'options.json'})"
-                        f"; boundary layer s0 = {s0:g} m/s for the figures."))
-    blocks.append(_table(["option", "value"], flatten(options) or [["(none recorded)", ""]]))
-    if kind == "launch":
-        proc = {k: v for k, v in launch.items() if k != "options"}
-        if proc:
-            blocks.append(("h", 3, "Processes (launch.json)"))
-            blocks.append(_table(["key", "value"], flatten(proc)))
-        for name in ("servo_config.json", "servo.json", "dynamics_server.json"):
-            extra = _read_json_opt(d / name)
-            if extra is not None:
-                blocks.append(("details", f"{name}", [_table(["key", "value"], flatten(extra) or [["(empty)", ""]])]))
+    ends, cut = _end_statements(summary, kind, n_ticks, t_end)
+    blocks.extend(ends)
+    blocks.extend(_verdict_blocks(summary, kind, cut))
 
     blocks.append(("h", 2, "Figures"))
-    caps = _captions(summary, s0, kind)
+    for n in ([rec_note] if rec_note else []) + fig_notes:
+        blocks.append(("note", n))
+    caps = _captions(summary, s0, kind, cut)
     if not figures:
         blocks.append(("note", "no figures"))
     for p in figures:
         blocks.append(_figure_block(p, caps.get(p.name, "a figure found in plots/.")))
 
+    blocks.append(("h", 2, "Headline numbers"))
+    blocks.append(("p", f"From {d.resolve()}/summary.json ({_RUN_KINDS[kind]}); the plots above are from plots/, "
+                        "drawn from the per-tick record when missing."))
+    blocks.append(("h", 3, "Tracking errors (true pose − command)"))
+    blocks.append(_error_table(summary))
+    start = start_offset_text(summary)
+    if start:
+        blocks.append(("p", start))
+    blocks.append(("h", 3, "Sliding function, forces, disturbance estimate, staleness"))
+    blocks.append(_table(["quantity", "value"], _headline_rows(summary, s0, kind, options, n_ticks)))
+    if kind == "launch":
+        blocks.append(("h", 3, "Launch timing and the two processes"))
+        blocks.append(_table(["quantity", "value"], _launch_rows(summary)))
+
+    blocks.append(("h", 2, "Settings"))
+    blocks.append(("p", f"The options that produced this run ({'launch.json' if kind == 'launch' else 'options.json'})"
+                        f"; boundary layer s0 = {s0:g} m/s for the figures."))
+    blocks.extend(_kv_blocks(options, ("option", "value")))
+    if kind == "launch":
+        proc = {k: v for k, v in launch.items() if k != "options"}
+        if proc:
+            blocks.append(("h", 3, "Processes (launch.json)"))
+            blocks.extend(_kv_blocks(proc))
+        for name in ("servo_config.json", "servo.json", "dynamics_server.json"):
+            extra = _read_json_opt(d / name)
+            if extra is not None:
+                blocks.append(("details", f"{name}", _kv_blocks(extra, empty="(empty)")))
+
     blocks.append(("h", 2, "All values"))
-    blocks.append(("details", "summary.json, flattened", [_table(["key", "value"], flatten(summary))]))
+    blocks.append(("details", "summary.json, flattened", _kv_blocks(summary)))
     return title, blocks, figures
 
 

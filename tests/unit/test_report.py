@@ -247,3 +247,179 @@ def test_applied_force_falls_back_to_none():
     f = report.applied_force_xy({"disturbance": "forces", "payload_error": 0.2}, {}, t)
     assert f.shape == (5, 2)
     assert report.s0_from_options({}) == 0.06 and report.s0_from_options({"s0_mps": 0.1}) == 0.1
+
+
+# ---------------------------------------------------------------------------------------------
+# The run report tells the truth at a glance (issue 14, section 3): how the run ended first, then the
+# verdict on the paper's claims, then the figures, then the tables; one tick count; no rows of nulls.
+
+
+def _h2(text: str) -> list[str]:
+    return re.findall(r"<h2>([^<]*)</h2>", text)
+
+
+def _first_block(text: str) -> str:
+    """The first element after the page's <h1>."""
+    body = text.split("</h1>", 1)[1].lstrip()
+    return body[: body.index("\n")]
+
+
+def test_run_report_opens_with_the_verdict_then_figures_then_tables(sim_dir):
+    from experiments.study import CLAIMS, CLAIMS_OF
+
+    out = report_json(sim_dir)
+    text = Path(out["html"]).read_text()
+    heads = _h2(text)
+    assert heads[0].startswith("Verdict")
+    assert heads.index("Figures") == 1 and heads.index("Headline numbers") == 2
+    assert heads[3:] == ["Settings", "All values"]
+    assert text.index("<h2>Figures</h2>") < text.index("<img") < text.index("<h2>Headline numbers</h2>")
+    assert '<p class="alert">' not in text  # the run ended at its end: nothing to say before the verdict
+    # one definition of each claim: experiments.study's, for this controller's claims, in its order
+    rows = re.findall(r"<tr><td>(\w+)</td><td>([^<]*)</td><td>([^<]*)</td><td>([^<]*)</td></tr>", text)
+    assert [r[0] for r in rows] == list(CLAIMS_OF["enhanced"])
+    for name, definition, this_run, verdict in rows:
+        assert html.unescape(definition) == CLAIMS[name]
+    verdicts = {r[0]: r[3] for r in rows}
+    assert verdicts["smaller_rms_xy"] == "not judged in a single run"  # needs a conventional run beside it
+    assert verdicts["estimate_tracks_disturbance"] == "not applicable"  # a 1 s run ends before t = 2 s
+    assert verdicts["inside_boundary_layer"] == "met" and verdicts["no_saturation_after_start"] == "met"
+    summary = json.loads((sim_dir / "summary.json").read_text())
+    assert f"max |s| {summary['max_abs_s']:.4f} m/s" in html.unescape(text)  # this run's figure beside the claim
+    md = Path(out["markdown"]).read_text()
+    assert md.index("## Verdict") < md.index("## Figures") < md.index("## Headline numbers") < md.index("## Settings")
+
+
+@pytest.mark.parametrize("summary,expect", [
+    ({"controller": "enhanced", "max_abs_s": 0.02, "rms_error": {"x_mm": 0.3, "y_mm": 0.3},
+      "disturbance_estimate": {"x_corr": 0.99, "y_corr": 0.9}, "saturated_frac_steady": 0.0,
+      "supervisor_stop_s": None},
+     {"inside_boundary_layer": "met", "smaller_rms_xy": "not judged in a single run",
+      "estimate_tracks_disturbance": "NOT MET", "no_saturation_after_start": "met"}),
+    ({"controller": "enhanced", "max_abs_s": 0.07, "disturbance_estimate": None, "saturated_frac_steady": 0.001,
+      "supervisor_stop_s": None},
+     {"inside_boundary_layer": "NOT MET", "smaller_rms_xy": "not judged in a single run",
+      "estimate_tracks_disturbance": "not applicable", "no_saturation_after_start": "NOT MET"}),
+    ({"controller": "conventional", "max_abs_s": 0.58, "saturated_frac_steady": 0.0, "supervisor_stop_s": 2.5},
+     {"leaves_boundary_layer": "met", "no_saturation_after_start": "NOT MET"}),
+    ({"controller": "pid", "max_abs_s": 0.1, "saturated_frac_steady": 0.0, "supervisor_stop_s": None},
+     {"no_saturation_after_start": "met"}),
+], ids=["enhanced-estimate-fails", "enhanced-outside-and-limited", "conventional-stopped", "pid"])
+def test_the_verdict_judges_the_claims_as_the_study_does(summary, expect):
+    from experiments.study import draw_claims
+
+    v = report.run_verdict(summary)
+    assert {c["claim"]: c["status"] for c in v["claims"]} == expect
+    # the same judgement as the study's per-draw one, claim by claim
+    judged = draw_claims(report.claims_row(summary), summary["controller"], None)
+    for c in v["claims"]:
+        if c["claim"] in judged and judged[c["claim"]] is not None:
+            assert (c["status"] == "met") is judged[c["claim"]]
+    assert v["met"] == sum(s == "met" for s in expect.values())
+    assert v["not_met"] == sum(s == "NOT MET" for s in expect.values())
+
+
+def test_the_verdict_of_a_run_without_a_controlled_tick_judges_nothing():
+    v = report.run_verdict({"controller": "enhanced", "ticks": 0, "supervisor_stop_s": 0.0,
+                            "error": "stopped by the supervisor before the first tick"})
+    assert not v["judged"] and v["met"] == v["not_met"] == 0
+
+
+@pytest.fixture(scope="module")
+def stopped_dir(tmp_path_factory) -> Path:
+    """A run the supervisor stops: PID under the base motion (22.b) hits leg 4's soft limit at t = 3.929 s."""
+    d = tmp_path_factory.mktemp("report-stopped") / "pid"
+    simulate(RunOptions(controller="pid", disturbance="base-motion", duration_s=4.0, out_dir=str(d)))
+    return d
+
+
+def test_a_stopped_run_report_says_so_first_with_reason_time_dynamics_and_ticks(stopped_dir):
+    summary = json.loads((stopped_dir / "summary.json").read_text())
+    assert summary["supervisor_stop_s"] is not None and summary["supervisor"]["reason"] == "leg soft limit"
+    n = len(R.load_record(stopped_dir)["t_s"])
+    k = summary["ticks"]
+    assert k < n  # the record runs on while the drive stops the platform
+    out = report_json(stopped_dir)
+    text = html.unescape(Path(out["html"]).read_text())
+    first = _first_block(text)
+    assert first.startswith('<p class="alert"><strong>STOPPED by the supervisor</strong>')
+    assert f"at t = {summary['supervisor_stop_s']:.3f} s: leg soft limit (leg 4, length " in first
+    snap = summary["supervisor"]["snapshot"]
+    assert f"Dynamics in use: snapshot seq {snap['seq']} of server sim, {snap['age_ms']:.2f} ms old (fresh)" in first
+    assert f"cover the first {k} of the {n} ticks, until the stop" in first
+    # one tick count: the loop's, with the controlled part named as such
+    assert f"<td>ticks</td><td>{n} (the numbers cover the first {k}, until the stop)</td>" in text
+    assert f"{n} ticks in the per-tick record" not in text
+    # the stop fails the claim made of every controller
+    assert re.search(r"<td>no_saturation_after_start</td>.*the supervisor stopped the platform at t = 3\.929 s"
+                     r"</td><td>NOT MET</td>", text)
+    md = Path(out["markdown"]).read_text()
+    assert md.split("\n", 2)[2].startswith("> **STOPPED by the supervisor** at t = 3.929 s")
+
+
+def test_peak_force_is_labelled_commanded_and_applied(stopped_dir, sim_dir):
+    summary = json.loads((sim_dir / "summary.json").read_text())
+    text = html.unescape(Path(report_json(sim_dir)["html"]).read_text())
+    assert f"<td>peak force commanded (any leg)</td><td>{summary['peak_force_n']:.1f} N</td>" in text
+    assert (f"<td>peak force applied (each command limited to the drive's {summary['drive_peak_force_n']:g} N peak)"
+            f"</td><td>{summary['peak_force_applied_n']:.1f} N</td>") in text
+    assert "(drive peak 720 N)" not in text  # the old label that read as the applied force
+    assert f"peak commanded force {summary['peak_force_n']:.1f} N (any leg), applied at most" in text  # Fig. 6
+
+
+def test_the_start_offset_of_trajectory_21_is_explained_beside_the_max_error(sim_dir):
+    s = json.loads((sim_dir / "summary.json").read_text())
+    text = html.unescape(Path(report_json(sim_dir)["html"]).read_text())
+    assert abs(s["max_error"]["z_mm"] + s["start_error"]["z_mm"]) < 1e-9  # the max z error is the start offset
+    assert "<td>max |e| after the first 0.1 s</td>" in text
+    assert f">{s['max_error_steady']['z_mm']:.3f}<" in text
+    assert "<td>at t = 0 (the command's start offset)</td>" in text
+    para = (f"The max z error, {s['max_error']['z_mm']:.3f} mm, is the command's start: trajectory (21) starts 2.61 mm "
+            f"above home (z(0) = 0.02·sin(π/24) m) while the platform stands at home, so the z error is "
+            f"{s['start_error']['z_mm']:.3f} mm at t = 0; after the first 0.1 s the max z error is "
+            f"{s['max_error_steady']['z_mm']:.3f} mm.")
+    tables = text.index("Tracking errors")
+    assert tables < text.index(para, tables) < text.index("Sliding function, forces")  # beside the max error ...
+    assert text.index(para) < text.index("<h2>Headline numbers</h2>")  # ... and in Fig. 4's caption
+
+
+def test_start_offset_text_of_other_commands():
+    e0 = {"x_mm": 1.5, "y_mm": 0.0, "z_mm": 0.1, "alpha_deg": 0.0, "beta_deg": 0.0, "gamma_deg": 0.0}
+    s = {"trajectory": "cmd.csv", "start_error": e0, "max_error": {**e0, "x_mm": 1.5},
+         "max_error_steady": {**e0, "x_mm": 0.2}}
+    t = report.start_offset_text(s)
+    assert t.startswith("The command starts -1.500 mm in x away from where the platform stands")
+    assert "the max x error is that offset; after the first 0.1 s the max x error is 0.200 mm." in t
+    assert "z" not in t.split("x error")[0]  # 0.1 mm is not worth explaining
+    assert report.start_offset_text({"start_error": {k: 0.0 for k in e0}}) is None
+    assert report.start_offset_text({}) is None
+
+
+def test_launch_report_has_no_rows_of_nulls_and_says_how_it_ended(sim_dir, tmp_path):
+    d = tmp_path / "launch"
+    _fake_launch_dir(d, sim_dir)
+    s = json.loads((d / "summary.json").read_text())
+    s.update({"interrupted_by": None, "left_running": [], "exit_code": 4, "rearms": None,
+              "phases_s": {"startup": 4.25, "run": 0.31, "summary": 0.42},
+              "ended_early": {"process": "servo", "why": "run control stop: someone else",
+                              "processes": {"servo": "run control stop: someone else"}}})
+    (d / "summary.json").write_text(json.dumps(s))
+    text = html.unescape(Path(report_json(d)["html"]).read_text())
+    first = _first_block(text)
+    assert first.startswith('<p class="alert"><strong>ENDED EARLY</strong> the run ended at t = 0.299 s')
+    assert "the servo ended it: run control stop: someone else" in first and "Exit code 4." in first
+    assert "interrupted by" not in text  # no row of nulls ...
+    assert not re.search(r"<td[^>]*>(null|n/a|n/a / n/a / n/a[^<]*)</td>", text)
+    assert re.search(r"Not set \(null\): [^<]*\binterrupted_by\b", text)  # ... the null keys named once instead
+    assert "<td>processes left running</td><td>none</td>" in text
+    # launch timing: the phases of the launch
+    assert "<td>start-up: launch to both processes ready</td><td>4.2 s</td>" in text
+    assert "<td>summary: last tick to the summary written</td><td>0.42 s</td>" in text
+    assert "<td>ticks</td><td>300</td>" in text and "7 of 300 ticks" in text  # one tick count
+
+
+def test_kv_blocks_leave_nulls_out_and_name_them():
+    blocks = report._kv_blocks({"a": 1, "b": None, "c": {"d": None, "e": "x"}})
+    assert blocks[0][2] == [["a", "1"], ["c.e", "x"]]
+    assert blocks[1] == ("p", "Not set (null): b, c.d.")
+    assert len(report._kv_blocks({"a": 1})) == 1
