@@ -598,7 +598,9 @@ def sweep_figure(rows: list[dict], out_path: Path, x_key: str = "staleness_ms",
     If the rows hold several ``trajectory`` values each gets its own line style. Rows that
     repeat a (group, trajectory, x) are averaged for the line and shown as small dots.
     Rows missing ``x`` or a y value are left out of that curve. A y axis whose positive values
-    span more than a factor of 10 is drawn on a log scale.
+    span more than a factor of 10 is drawn on a log scale. Rows with a single distinct ``x``
+    value raise ValueError (a column of points, nothing to read across: say so instead,
+    ``experiments.sweep.figure_plan``).
     """
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
@@ -611,6 +613,8 @@ def sweep_figure(rows: list[dict], out_path: Path, x_key: str = "staleness_ms",
     xs = np.array([_num(r[x_key]) for r in pts])
     if np.any(xs < 0):
         raise ValueError(f"{x_key} must be >= 0 on a log axis")
+    if np.unique(xs).size < 2:
+        raise ValueError(f"every row has the same {x_key} ({xs[0]:g}): nothing to draw against it")
     pos = xs[xs > 0]
     has_zero = bool(np.any(xs == 0))
     if pos.size:

@@ -1008,13 +1008,19 @@ def _sweep_report(d: Path, replot: bool):
     notes = []
     plot_dir = d / "plots"
     pngs = sorted(plot_dir.glob("*.png")) if plot_dir.is_dir() else []
+    not_drawn = res.get("figures_not_drawn") if isinstance(res.get("figures_not_drawn"), dict) else {}
     if (not pngs or replot) and rows:
-        try:
-            from .plots import sweep_figure
+        xs = {_num(r.get("staleness_ms")) for r in rows} - {None}
+        if len(xs) < 2:  # a column of points: nothing to read across
+            not_drawn = {**not_drawn, "sweep.png": "not drawn: every run has the same snapshot staleness"
+                         + (f" ({next(iter(xs)):g} ms)" if xs else "") + ", so there is no curve to draw"}
+        else:
+            try:
+                from .plots import sweep_figure
 
-            sweep_figure(rows, plot_dir / "sweep.png")
-        except Exception as e:  # noqa: BLE001
-            notes.append(f"could not draw the sweep figure from the rows: {type(e).__name__}: {e}")
+                sweep_figure(rows, plot_dir / "sweep.png")
+            except Exception as e:  # noqa: BLE001
+                notes.append(f"could not draw the sweep figure from the rows: {type(e).__name__}: {e}")
         pngs = sorted(plot_dir.glob("*.png")) if plot_dir.is_dir() else []
 
     title = f"spm sweep: {d.resolve()}"
@@ -1034,14 +1040,30 @@ def _sweep_report(d: Path, replot: bool):
 
     blocks.append(("h", 2, "Staleness tolerance"))
     if isinstance(tol, dict) and tol:
+        from .sweep import TOLERANCE_DEFINITION, grid_text, tolerance_text
+
         dbl = res.get("doubled_at_ms") if isinstance(res.get("doubled_at_ms"), dict) else None
-        blocks.append(("p", "The largest snapshot staleness each controller tolerates, as spm sweep computed it "
-                            "(results.json tolerance_ms; the criterion is spm sweep's: see experiments/sweep.py)"
-                      + ("; and the first staleness at which its error had doubled (doubled_at_ms)" if dbl else "")
-                      + ". n/a: null in results.json."))
-        headers = ["controller", "tolerated staleness (ms)"] + (["error doubled at (ms)"] if dbl else [])
-        trows = [[str(k), fmt(v, "g")] + ([fmt(dbl.get(k), "g")] if dbl else []) for k, v in tol.items()]
-        blocks.append(_table(headers, trows, numeric=range(1, len(headers))))
+        grids = _tolerance_grids(res, rows, config, list(tol))
+        nxt = res.get("tolerance_next_ms") if isinstance(res.get("tolerance_next_ms"), dict) else {}
+        head = res.get("headline_case") if isinstance(res.get("headline_case"), dict) else {}
+        definition = res.get("tolerance_definition") or TOLERANCE_DEFINITION
+        blocks.append(("p", definition[0].upper() + definition[1:] + ". It is resolved on the grid of ages the sweep "
+                       "ran, no finer: a tolerance of 50 ms on the grid 0, 5, 50, 500 ms says the error was within "
+                       "10% at 50 ms and not at 500 ms, so the limit lies in [50, 500) ms."
+                       + (" The case: " + ", ".join(f"{k} {v}" for k, v in head.items()) + "." if head else "")
+                       + (" Error doubled at: the first grid age at which the RMS position error was at least twice "
+                          "the zero-age run's." if dbl else "") + " n/a: null in results.json (no zero-age run)."))
+        headers = ["controller", "tolerated staleness (ms)", "grid it was resolved on", "what the grid says"] \
+            + (["error doubled at (ms)"] if dbl else [])
+        trows = []
+        for k, v in tol.items():
+            g = grids.get(k)
+            nx = nxt.get(k) if k in nxt else _next_on(g, _num(v))
+            trows.append([str(k), fmt(v, "g"), grid_text(g) if g else NA,
+                          tolerance_text(_num(v), _num(nx)) if _num(v) is not None else NA]
+                         + ([(fmt(dbl.get(k), "g") if _num(dbl.get(k)) is not None else
+                              "never within the grid" if g and _num(v) is not None else NA)] if dbl else []))
+        blocks.append(_table(headers, trows, numeric=[1]))
     else:
         blocks.append(("p", "results.json holds no tolerance_ms table."))
 
@@ -1055,17 +1077,53 @@ def _sweep_report(d: Path, replot: bool):
 
     blocks.append(("h", 2, "Settings"))
     blocks.append(_table(["setting", "value"], flatten(config) or [["(none recorded)", ""]]))
-    other = {k: v for k, v in res.items() if k not in ("config", "rows", "tolerance_ms", "doubled_at_ms")}
+    other = {k: v for k, v in res.items() if k not in ("config", "rows", "tolerance_ms", "doubled_at_ms",
+                                                        "tolerance_definition", "figures_not_drawn")}
     if other:
         blocks.append(("h", 3, "Other entries of results.json"))
         blocks.append(_table(["key", "value"], flatten(other)))
 
     blocks.append(("h", 2, "Figures"))
+    for name, why in not_drawn.items():
+        blocks.append(("note", f"{name} {why}."))
     if not pngs:
         blocks.append(("note", "no figures"))
     for p in pngs:
         blocks.append(_figure_block(p, _sweep_caption(p.name)))
     return title, blocks, pngs
+
+
+def _next_on(grid, tol):
+    """The grid age after ``tol`` (ms), or None (older results.json files have no tolerance_next_ms)."""
+    if not grid or tol is None:
+        return None
+    later = [a for a in grid if a > tol]
+    return min(later) if later else None
+
+
+def _tolerance_grids(res: dict, rows: list[dict], config: dict, controllers: list) -> dict:
+    """Each controller's grid of constant ages (ms) its tolerance was resolved on.
+
+    From ``tolerance_grid_ms`` when results.json has it; else from the rows of the headline case
+    (constant-age models), else the sweep's ``ages_ms``.
+    """
+    g = res.get("tolerance_grid_ms")
+    if isinstance(g, dict) and g:
+        return {k: [a for a in v if _num(a) is not None] for k, v in g.items() if isinstance(v, list)}
+    head = res.get("headline_case") if isinstance(res.get("headline_case"), dict) else {}
+    out = {}
+    for c in controllers:
+        ages = sorted({_num(r.get("staleness_ms")) for r in rows if r.get("controller") == c
+                       and str(r.get("model", "none")).startswith(("none", "const:"))
+                       and all(r.get(k) == v for k, v in head.items() if k in r)} - {None})
+        if ages:
+            out[c] = ages
+    if out:
+        return out
+    ages = res.get("ages_ms") or config.get("ages_ms")
+    if isinstance(ages, list):
+        return {c: sorted(a for a in (_num(x) for x in ages) if a is not None) for c in controllers}
+    return {}
 
 
 _STUDY_FIGURES = ("study_figures.png", "study_claims.png", "study_tolerance.png")

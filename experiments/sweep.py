@@ -15,9 +15,13 @@ local process pool) or on a Dask cluster (``experiments.executors``: ``--schedul
 finished point is appended to ``points.jsonl`` at once, so an interrupted sweep resumes
 without redoing them, on either engine. Outputs: ``results.csv``, ``results.json``, ``plots/``.
 
-Staleness tolerance: the largest staleness at which a controller's RMS position error
-(``sqrt(rms_x^2 + rms_y^2 + rms_z^2)``) stays within 10% of its zero-staleness run, at every
-grid point up to it.
+Staleness tolerance (``TOLERANCE_DEFINITION``): the largest staleness at which a controller's
+RMS position error (``sqrt(rms_x^2 + rms_y^2 + rms_z^2)``) stays within 10% of its
+zero-staleness run, at every grid point up to it. It is resolved on the grid's constant ages
+only: a tolerance of 50 ms on the grid 0, 5, 50, 500 ms says the error was within 10% at 50 ms
+and not at 500 ms, so the limit lies in [50, 500) ms. ``results.json`` gives the grid of each
+controller's curve (``tolerance_grid_ms``) and the grid age after the tolerance
+(``tolerance_next_ms``, None when the error stayed within 10% over the whole grid).
 """
 
 from __future__ import annotations
@@ -42,6 +46,10 @@ DEFAULT_AGES_MS = (0, 1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000)
 EXTENSION_MS = (5000, 10000)
 QUICK_AGES_MS = (0, 5, 50, 500)
 TOLERANCE_FRACTION = 0.10
+TOLERANCE_DEFINITION = (
+    "staleness tolerance: the largest constant snapshot age of the grid at which the RMS position error "
+    "sqrt(rms_x^2 + rms_y^2 + rms_z^2) stays within 10% of the zero-age run's, at every age of the grid up to it; "
+    "the true limit lies between it and the grid's next age")
 SWEEP_RUN_MAX_S = 600.0  # the longest single run of a sweep grid (s)
 ROW_KEYS = ("controller", "trajectory", "staleness_ms", "period_ms", "rms_x_mm", "rms_y_mm", "rms_z_mm",
             "max_abs_s")
@@ -244,13 +252,28 @@ def run_point(p: Point) -> dict:
     return row
 
 
-def _progress(done: int, total: int, t0: float, out=sys.stderr) -> None:
+def _progress(done: int, total: int, t0: float, out=sys.stderr, first: int = 0) -> None:
+    """The sweep's progress bar on ``out``: runs done of ``total``, time elapsed and an estimate of the time left.
+
+    Parameters
+    ----------
+    done, total : int
+        Runs finished (resumed ones included) and runs of the grid.
+    t0 : float
+        ``time.monotonic()`` when this session started running.
+    out : file
+        Where the bar goes (stderr).
+    first : int
+        Runs already finished when this session started (resumed from ``points.jsonl``): the
+        estimate is from this session's runs only, and there is none before its first run ends.
+    """
     w = 30
     f = done / total if total else 1.0
     el = time.monotonic() - t0
-    eta = el / done * (total - done) if done else float("nan")
-    out.write(f"\r[{'#' * int(w * f)}{'.' * (w - int(w * f))}] {done}/{total}  {el:5.0f} s elapsed, "
-              f"{eta:5.0f} s left ")
+    ran = done - first
+    left = (f"{el / ran * (total - done):5.0f} s left" if ran > 0 and done < total
+            else "    0 s left" if done >= total else "time left: after the first run")
+    out.write(f"\r[{'#' * int(w * f)}{'.' * (w - int(w * f))}] {done}/{total}  {el:5.0f} s elapsed, {left} ")
     out.flush()
 
 
@@ -263,15 +286,18 @@ def run_points(points: list, store: Path, ex, progress, done_rows: dict, fn=None
     ``RunFailed``. ``log``: where lines about lost workers go (default stderr).
     """
     fn = run_point if fn is None else fn
-    show = _progress if progress is True else (progress or None)
     say = log or (lambda m: sys.stderr.write(("\n" if progress is True else "") + m + "\n"))
     todo = [p for p in points if p.key not in done_rows]
     total = len(points)
     t0 = time.monotonic()
     n = total - len(todo)
+    show = (lambda d, tot, start, first=n: _progress(d, tot, start, first=first)) if progress is True \
+        else (progress or None)
     if show:
         show(n, total, t0)
     if not todo:
+        if progress is True:
+            sys.stderr.write("\n")  # the bar's line ends before anything else is written
         return done_rows
     futs = {}
     reported = 0
@@ -348,6 +374,55 @@ def tolerance(curve: list[tuple]) -> float | None:
     return best
 
 
+def next_age(curve: list[tuple], tol: float | None) -> float | None:
+    """The grid age after the tolerance ``tol`` (ms): the first at which the error was over 10%; None if none was.
+
+    Parameters
+    ----------
+    curve : list of (float, float)
+        ``(age_ms, rms_pos_mm)`` sorted by age, as ``const_curves`` gives it.
+    tol : float or None
+        The curve's ``tolerance`` (ms).
+
+    Returns
+    -------
+    float or None
+        The smallest grid age above ``tol`` (ms), or None when ``tol`` is the grid's largest age
+        (the error stayed within 10% over the whole grid) or is None.
+    """
+    if tol is None:
+        return None
+    later = [a for a, _ in curve if a > tol]
+    return min(later) if later else None
+
+
+def grid_text(ages_ms) -> str:
+    """``0, 5, 50, 500 ms``: a grid of ages as the output writes it."""
+    return ", ".join(f"{a:g}" for a in ages_ms) + " ms" if ages_ms else "no ages"
+
+
+def tolerance_text(tol: float | None, nxt: float | None) -> str:
+    """What a tolerance resolved on a grid says: ``50 ms (within 10% at 50 ms, not at 500 ms: ...)``.
+
+    Parameters
+    ----------
+    tol : float or None
+        The tolerance (ms), ``tolerance``'s; None: not computed (no zero-age run of the case).
+    nxt : float or None
+        The grid age after it (ms), ``next_age``'s.
+
+    Returns
+    -------
+    str
+        The tolerance with the bracket the grid puts the true limit in.
+    """
+    if tol is None:
+        return "- (no zero-age run to compare with)"
+    if nxt is None:
+        return f"{tol:g} ms (within 10% up to the grid's largest age: the limit is {tol:g} ms or more)"
+    return f"{tol:g} ms (within 10% at {tol:g} ms, not at {nxt:g} ms: the limit lies in [{tol:g}, {nxt:g}) ms)"
+
+
 def doubling(curve: list[tuple]) -> float | None:
     """The first age at which the RMS position error has at least doubled (None: never within the grid)."""
     if not curve or curve[0][0] != 0:
@@ -364,16 +439,22 @@ def analyse(rows: list[dict], cfg: SweepConfig) -> dict:
     by_case = {}
     for case, c in curves.items():
         name = "|".join(str(x) for x in case)
-        by_case[name] = {"tolerance_ms": tolerance(c), "doubled_at_ms": doubling(c), "max_age_ms": c[-1][0]}
+        t = tolerance(c)
+        by_case[name] = {"tolerance_ms": t, "doubled_at_ms": doubling(c), "max_age_ms": c[-1][0],
+                         "next_age_ms": next_age(c, t)}
     head = (cfg.trajectories[0], cfg.disturbances[0], 0.0, "none")
     tol = {}
     dbl = {}
+    grid_ms = {}
+    nxt = {}
     for ctl in cfg.controllers:
         if ctl == "frozen":
             continue
         c = curves.get((ctl, *head))
         tol[ctl] = tolerance(c) if c else None
         dbl[ctl] = doubling(c) if c else None
+        grid_ms[ctl] = [a for a, _ in c] if c else []  # the ages the tolerance was resolved on
+        nxt[ctl] = next_age(c, tol[ctl]) if c else None
     frozen = {r["trajectory"] + "|" + r["disturbance"]: r["rms_pos_mm"] for r in rows if r["controller"] == "frozen"}
     # how far each compensation extends the tolerance, per controller, trajectory and disturbance
     comp: dict = {}
@@ -391,7 +472,8 @@ def analyse(rows: list[dict], cfg: SweepConfig) -> dict:
         if us and base_us:
             cost[mode] = statistics.median(us) - statistics.median(base_us)
     never = [k for k, v in by_case.items() if v["doubled_at_ms"] is None]
-    return {"tolerance_ms": tol, "doubled_at_ms": dbl, "by_case": by_case, "frozen_rms_pos_mm": frozen,
+    return {"tolerance_ms": tol, "doubled_at_ms": dbl, "tolerance_grid_ms": grid_ms, "tolerance_next_ms": nxt,
+            "tolerance_definition": TOLERANCE_DEFINITION, "by_case": by_case, "frozen_rms_pos_mm": frozen,
             "compensation": comp, "compensation_cost_us_per_tick": cost,
             "never_doubled_within_grid": never,
             "headline_case": {"trajectory": head[0], "disturbance": head[1], "payload_error": 0.0,
@@ -434,8 +516,61 @@ def sweep(cfg: SweepConfig, out_dir: Path, workers: int | None = None, progress=
     return res
 
 
+def _x_values(rows: list[dict], x_key: str) -> list[float]:
+    """The distinct numeric values of ``x_key`` in ``rows``, sorted."""
+    return sorted({float(r[x_key]) for r in rows if isinstance(r.get(x_key), (int, float))
+                   and not isinstance(r.get(x_key), bool) and math.isfinite(r[x_key])})
+
+
+def figure_plan(rows: list[dict], res: dict) -> tuple[list[tuple], dict]:
+    """The sweep's figures: ``([(file name, rows, x_key), ...], {file name: why it is not drawn})``.
+
+    A figure whose rows hold a single x value (``spm sweep --quick`` runs one update period) would
+    be a column of points with nothing to read across: it is not drawn, and the reason is given
+    instead (``results.json``: ``figures_not_drawn``).
+    """
+    const = [r for r in rows if r["model"] == "none" or r["model"].startswith("const:")]
+    head = res.get("headline_case", {})
+    sets = []
+    for dist in sorted({r["disturbance"] for r in const}):
+        sel = [r for r in const if r["disturbance"] == dist and r["payload_error"] == 0.0
+               and r["compensation"] == "none"]
+        if sel:
+            sets.append((f"staleness_const_{dist}.png", sel, "staleness_ms", "snapshot age"))
+    comp = [r for r in const if r["compensation"] != "none" or (
+        r["disturbance"] == head.get("disturbance") and r["payload_error"] == 0.0
+        and r["controller"] in ("enhanced", "conventional"))]
+    if any(r["compensation"] != "none" for r in comp):
+        sets.append(("compensation.png", [{**r, "controller": f"{r['controller']}+{r['compensation']}"} for r in comp],
+                     "staleness_ms", "snapshot age"))
+    per = [r for r in rows if r["model"].startswith("period:")]
+    if per:
+        sets.append(("update_period.png", [{**r, "controller": f"{r['controller']} D={'P' if r['staleness_ms'] else '0'}"}
+                                           for r in per], "period_ms", "update period"))
+    real = [r for r in rows if r.get("source") == "launch"]
+    if real:
+        sim = [r for r in const if r["controller"] in {x["controller"] for x in real}
+               and r["trajectory"] in {x["trajectory"] for x in real}
+               and r["disturbance"] == "forces" and r["payload_error"] == 0.0 and r["compensation"] == "none"]
+        # one line per controller and system: the real one solid beside its simulation
+        sets.append(("real_vs_simulated.png", [{**r, "controller": f"{r['controller']} (real)"} for r in real]
+                     + [{**r, "controller": f"{r['controller']} (simulated)"} for r in sim], "staleness_ms",
+                     "staleness"))
+    draw, skipped = [], {}
+    for name, sel, x_key, what in sets:
+        xs = _x_values(sel, x_key)
+        if len(xs) < 2:
+            skipped[name] = (f"not drawn: every run has the same {what}"
+                             + (f" ({xs[0]:g} ms)" if xs else "") + ", so there is no curve to draw")
+        else:
+            draw.append((name, sel, x_key))
+    return draw, skipped
+
+
 def write_outputs(out_dir: Path, res: dict) -> None:
     rows = res["rows"]
+    draw, skipped = figure_plan(rows, res)
+    res["figures_not_drawn"] = skipped
     (out_dir / "results.json").write_text(json.dumps(res, indent=1, default=float) + "\n")
     keys = list(ROW_KEYS) + [k for k in (rows[0] if rows else {}) if k not in ROW_KEYS and k != "key"]
     with (out_dir / "results.csv").open("w", newline="") as f:
@@ -447,32 +582,10 @@ def write_outputs(out_dir: Path, res: dict) -> None:
 
         plots = out_dir / "plots"
         plots.mkdir(exist_ok=True)
-        const = [r for r in rows if r["model"] == "none" or r["model"].startswith("const:")]
-        head = res.get("headline_case", {})
-        for dist in sorted({r["disturbance"] for r in const}):
-            sel = [r for r in const if r["disturbance"] == dist and r["payload_error"] == 0.0
-                   and r["compensation"] == "none"]
-            if sel:
-                sweep_figure(sel, plots / f"staleness_const_{dist}.png")
-        comp = [r for r in const if r["compensation"] != "none" or (
-            r["disturbance"] == head.get("disturbance") and r["payload_error"] == 0.0
-            and r["controller"] in ("enhanced", "conventional"))]
-        if any(r["compensation"] != "none" for r in comp):
-            sweep_figure([{**r, "controller": f"{r['controller']}+{r['compensation']}"} for r in comp],
-                         plots / "compensation.png")
-        per = [r for r in rows if r["model"].startswith("period:")]
-        if per:
-            sweep_figure([{**r, "controller": f"{r['controller']} D={'P' if r['staleness_ms'] else '0'}"}
-                          for r in per], plots / "update_period.png", x_key="period_ms")
-        real = [r for r in rows if r.get("source") == "launch"]
-        if real:
-            sim = [r for r in const if r["controller"] in {x["controller"] for x in real}
-                   and r["trajectory"] in {x["trajectory"] for x in real}
-                   and r["disturbance"] == "forces" and r["payload_error"] == 0.0 and r["compensation"] == "none"]
-            # one line per controller and system: the real one solid beside its simulation
-            sweep_figure([{**r, "controller": f"{r['controller']} (real)"} for r in real]
-                         + [{**r, "controller": f"{r['controller']} (simulated)"} for r in sim],
-                         plots / "real_vs_simulated.png")
+        for name in skipped:  # drawn by an earlier session of this directory: it would contradict the note
+            (plots / name).unlink(missing_ok=True)
+        for name, sel, x_key in draw:
+            sweep_figure(sel, plots / name, x_key=x_key)
     except Exception as e:  # noqa: BLE001 -- figures are derived; the data is already written
         (out_dir / "plots_error.txt").write_text(f"{type(e).__name__}: {e}\n")
 
@@ -527,18 +640,20 @@ def real_sweep(out_dir: Path, delays_ms=(0, 2, 5, 10, 20, 50, 100), controllers=
     done = load_points(store)
     pts = [RealPoint(c, trajectory, float(d), duration_s=duration_s) for c in controllers for d in delays_ms]
     t0 = time.monotonic()
+    resumed = 0  # points of an earlier session met so far: the time left is estimated from this session's runs
     with store.open("a") as f:
         for i, p in enumerate(pts):
             if progress:
-                _progress(i, len(pts), t0)
+                _progress(i, len(pts), t0, first=resumed)
             if p.key in done:
+                resumed += 1
                 continue
             row = run_real_point(p, out_dir / "runs")
             done[p.key] = row
             f.write(json.dumps(row) + "\n")
             f.flush()
     if progress:
-        _progress(len(pts), len(pts), t0)
+        _progress(len(pts), len(pts), t0, first=resumed)
         sys.stderr.write("\n")
     # the same cases in simulation at the measured staleness, for the overlay
     sim_cfg = SweepConfig(controllers=tuple(controllers), trajectories=(trajectory,),

@@ -83,6 +83,35 @@ def _check(fn, *a, **kw):
         raise
 
 
+def summary_lines(res: dict, out) -> list[str]:
+    """The human summary of a sweep: runs, engine, the tolerance's definition and grid, each controller's."""
+    from experiments.sweep import TOLERANCE_DEFINITION, grid_text, tolerance_text
+
+    lines = [f"{res['points']} runs in {res['wall_s']:.0f} s -> {out}/results.csv, results.json, plots/"]
+    if res.get("engine"):
+        lines.append(f"  {engine_line(res['engine'])}")
+    grids = res.get("tolerance_grid_ms") or {}
+    nxt = res.get("tolerance_next_ms") or {}
+    head = res.get("headline_case") or {}
+    import textwrap
+
+    lines += textwrap.wrap(res.get("tolerance_definition") or TOLERANCE_DEFINITION, 100, initial_indent="  ",
+                           subsequent_indent="    ")
+    same = len({tuple(g) for g in grids.values()}) == 1
+    if grids and same:
+        case = ", ".join(f"{k} {v}" for k, v in head.items()) if head else ""
+        lines.append(f"  grid of constant snapshot ages: {grid_text(next(iter(grids.values())))}"
+                     + (f" ({case})" if case else ""))
+    for c, tol in res["tolerance_ms"].items():
+        d = (res.get("doubled_at_ms") or {}).get(c)
+        lines.append(f"  {c:13s} staleness tolerance {tolerance_text(tol, nxt.get(c))}"
+                     + ("" if same or c not in grids else f" on the grid {grid_text(grids[c])}")
+                     + f"; error doubled at: {'never within the grid' if d is None else f'{d:g} ms'}")
+    for name, why in (res.get("figures_not_drawn") or {}).items():
+        lines.append(f"  plots/{name} {why}")
+    return lines
+
+
 class Sweep:
     name = "sweep"
     help = "staleness sweeps: how stale may the dynamics be, and how much latency can the servo take?"
@@ -182,18 +211,15 @@ class Sweep:
         if args.json:
             emit_json({"rows": [{k: r.get(k) for k in keys} for r in res["rows"]],
                        "tolerance_ms": res["tolerance_ms"], "doubled_at_ms": res.get("doubled_at_ms"),
+                       "tolerance_grid_ms": res.get("tolerance_grid_ms"),
+                       "tolerance_next_ms": res.get("tolerance_next_ms"),
+                       "tolerance_definition": res.get("tolerance_definition"),
                        "never_doubled_within_grid": res.get("never_doubled_within_grid"),
                        "headline_case": res.get("headline_case"), "points": res["points"], "wall_s": res["wall_s"],
+                       "figures_not_drawn": res.get("figures_not_drawn"),
                        "engine": res.get("engine"), "out_dir": str(out)})
         else:
-            print(f"{res['points']} runs in {res['wall_s']:.0f} s -> {out}/results.csv, results.json, plots/")
-            if res.get("engine"):
-                print(f"  {engine_line(res['engine'])}")
-            for c, tol in res["tolerance_ms"].items():
-                d = (res.get("doubled_at_ms") or {}).get(c)
-                print(f"  {c:13s} staleness tolerance (RMS position within 10%): "
-                      f"{'-' if tol is None else f'{tol:g} ms'}; error doubled at: "
-                      f"{'never within the grid' if d is None else f'{d:g} ms'}")
+            print("\n".join(summary_lines(res, out)))
         return 0
 
 

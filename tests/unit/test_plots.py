@@ -169,8 +169,13 @@ def test_sweep_figure_zero_staleness_groups_and_trajectories(tmp_path):
 def test_sweep_figure_variants(tmp_path):
     rows = [r for r in sweep_rows() if r["trajectory"] == "paper" and r["staleness_ms"] > 0]
     assert_png(plots.sweep_figure(rows, tmp_path / "one_traj.png", y_keys=("rms_x_mm",)))
-    rows0 = [r for r in sweep_rows() if r["staleness_ms"] == 0 and r["controller"] == "enhanced"]
-    assert_png(plots.sweep_figure(rows0, tmp_path / "only_zero.png", y_keys=("rms_x_mm", "rms_z_mm", "max_abs_s")))
+    rows0 = [r for r in sweep_rows() if r["staleness_ms"] in (0, 1) and r["controller"] == "enhanced"]
+    assert_png(plots.sweep_figure(rows0, tmp_path / "zero_and_one.png", y_keys=("rms_x_mm", "rms_z_mm", "max_abs_s")))
+    # a single x value is a column of points with nothing to read across: not drawn (the sweep says so instead)
+    only0 = [r for r in sweep_rows() if r["staleness_ms"] == 0]
+    with pytest.raises(ValueError, match="every row has the same staleness_ms"):
+        plots.sweep_figure(only0, tmp_path / "only_zero.png")
+    assert not (tmp_path / "only_zero.png").exists()
     with pytest.raises(ValueError):
         plots.sweep_figure([], tmp_path / "empty.png")
     with pytest.raises(ValueError):

@@ -212,8 +212,13 @@ def test_sweep_report(tmp_path, with_plot):
     assert ">0.300<" in text and ">4.500<" in text  # rms_x_mm with 3 decimals
     assert ">0.1800<" in text  # max_abs_s with 4 decimals
     assert "a &lt;b&gt; &amp; c" in text  # an extra key, escaped
-    assert '>enhanced</td><td class="num">8</td><td class="num">n/a<' in text  # tolerance, doubling
-    assert '>conventional</td><td class="num">n/a</td><td class="num">2<' in text
+    plain = html.unescape(text)
+    # tolerance, the grid it was resolved on, what that grid says, doubling
+    assert ('>enhanced</td><td class="num">8</td><td>0, 2, 8 ms</td><td>8 ms (within 10% up to the grid\'s largest '
+            'age: the limit is 8 ms or more)</td><td>never within the grid<') in plain
+    assert '>conventional</td><td class="num">n/a</td><td>0, 2, 8 ms</td><td>n/a</td><td>2<' in plain
+    assert "Staleness tolerance: the largest constant snapshot age of the grid at which" in plain  # defined here
+    assert "experiments/sweep.py" not in plain
     assert "resume_key_marker" not in text  # spm sweep's resume key column is left out
     assert "wall_s" in text and "controllers" in text  # other entries and the config
     md = Path(out["markdown"])
@@ -423,3 +428,26 @@ def test_kv_blocks_leave_nulls_out_and_name_them():
     assert blocks[0][2] == [["a", "1"], ["c.e", "x"]]
     assert blocks[1] == ("p", "Not set (null): b, c.d.")
     assert len(report._kv_blocks({"a": 1})) == 1
+
+
+def test_sweep_report_names_the_grid_and_does_not_draw_a_single_x(tmp_path):
+    """A sweep of one staleness value: no figure with one x (a note says so), and the tolerance's grid named."""
+    d = tmp_path / "sweep1"
+    d.mkdir()
+    rows = [{"controller": c, "trajectory": "paper", "staleness_ms": 10.0, "rms_x_mm": 1.0, "rms_y_mm": 1.0,
+             "rms_z_mm": 1.0, "max_abs_s": 0.02, "model": "period:10:10"} for c in ("enhanced", "pid")]
+    (d / "results.json").write_text(json.dumps({
+        "rows": rows, "tolerance_ms": {"enhanced": 50.0, "pid": 0.0},
+        "tolerance_grid_ms": {"enhanced": [0, 5, 50, 500], "pid": [0, 5, 50, 500]},
+        "tolerance_next_ms": {"enhanced": 500.0, "pid": 5.0},
+        "figures_not_drawn": {"update_period.png": "not drawn: every run has the same update period (10 ms), so "
+                                                   "there is no curve to draw"}}))
+    out = report_json(d)
+    assert out["figures"] == [] and not (d / "plots" / "sweep.png").exists()
+    text = html.unescape(Path(out["html"]).read_text())
+    assert "sweep.png not drawn: every run has the same snapshot staleness (10 ms), so there is no curve to draw." \
+        in text
+    assert "update_period.png not drawn: every run has the same update period (10 ms)" in text
+    assert ("<td>enhanced</td><td class=\"num\">50</td><td>0, 5, 50, 500 ms</td><td>50 ms (within 10% at 50 ms, not "
+            "at 500 ms: the limit lies in [50, 500) ms)</td>") in text
+    assert "<td>0 ms (within 10% at 0 ms, not at 5 ms: the limit lies in [0, 5) ms)</td>" in text

@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from experiments.sweep import doubling, tolerance
+from experiments.sweep import doubling, next_age, tolerance, tolerance_text
 
 ROW_KEYS = ("controller", "trajectory", "staleness_ms", "period_ms", "rms_x_mm", "rms_y_mm", "rms_z_mm", "max_abs_s")
 
@@ -69,3 +69,61 @@ def test_tolerance_and_doubling_definitions():
     assert tolerance(curve) == 5  # the first excursion beyond 10% ends the tolerance
     assert doubling(curve) == 100
     assert doubling([(0, 1.0), (10, 1.5)]) is None  # never doubled within the grid
+
+
+def test_the_quick_sweep_says_which_grid_its_tolerance_was_resolved_on(quick):
+    out, res = quick
+    on_disk = json.loads((out / "results.json").read_text())
+    for r in (res, on_disk):
+        assert r["tolerance_grid_ms"] == {c: [0.0, 5.0, 50.0, 500.0] for c in ("conventional", "enhanced", "pid")}
+        for c, tol in r["tolerance_ms"].items():
+            later = [a for a in r["tolerance_grid_ms"][c] if a > tol]
+            assert r["tolerance_next_ms"][c] == (min(later) if later else None)
+        assert r["tolerance_definition"].startswith("staleness tolerance: the largest constant snapshot age of the grid")
+    from spm_cli.commands.sweep_cmd import summary_lines
+
+    text = "\n".join(summary_lines(res, out))
+    assert "grid of constant snapshot ages: 0, 5, 50, 500 ms" in text
+    assert "staleness tolerance: the largest constant snapshot age of the grid at which" in text  # defined
+    for c, tol in res["tolerance_ms"].items():
+        assert f"{c:13s} staleness tolerance {tolerance_text(tol, res['tolerance_next_ms'][c])}" in text
+
+
+def test_a_figure_with_a_single_x_value_is_not_drawn_but_said(quick):
+    out, res = quick
+    # --quick runs one update period (10 ms): the update-period figure would be a column of points
+    assert not (out / "plots" / "update_period.png").exists()
+    assert res["figures_not_drawn"] == {"update_period.png": "not drawn: every run has the same update period "
+                                                             "(10 ms), so there is no curve to draw"}
+    assert (out / "plots" / "staleness_const_forces.png").is_file()  # four ages: drawn
+    from spm_cli.commands.sweep_cmd import summary_lines
+
+    assert summary_lines(res, out)[-1] == ("  plots/update_period.png not drawn: every run has the same update period "
+                                           "(10 ms), so there is no curve to draw")
+
+
+def test_next_age_and_tolerance_text():
+    curve = [(0, 1.0), (5, 1.05), (50, 1.09), (500, 1.5)]
+    assert tolerance(curve) == 50 and next_age(curve, 50) == 500
+    assert next_age(curve[:3], 50) is None and next_age(curve, None) is None
+    assert tolerance_text(50, 500) == ("50 ms (within 10% at 50 ms, not at 500 ms: the limit lies in [50, 500) ms)")
+    assert tolerance_text(50, None) == "50 ms (within 10% up to the grid's largest age: the limit is 50 ms or more)"
+    assert tolerance_text(None, None).startswith("-")
+
+
+def test_the_progress_line_never_says_nan(monkeypatch):
+    import io
+
+    import experiments.sweep as sw
+
+    monkeypatch.setattr(sw.time, "monotonic", lambda: 106.0)
+    lines = []
+    for done, first in ((0, 0), (5, 5), (6, 5), (17, 5)):
+        buf = io.StringIO()
+        sw._progress(done, 17, 100.0, out=buf, first=first)
+        lines.append(buf.getvalue())
+    assert all("nan" not in x for x in lines)
+    assert lines[0].endswith("0/17      6 s elapsed, time left: after the first run ")
+    assert lines[1].endswith("time left: after the first run ")  # resumed rows say nothing of this session's speed
+    assert lines[2].endswith("6/17      6 s elapsed,    66 s left ")  # one run in 6 s, 11 to go
+    assert lines[3].endswith("17/17      6 s elapsed,     0 s left ")
