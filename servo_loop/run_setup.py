@@ -130,9 +130,13 @@ class RunSetup:
         self.period_s = period_s
         traj = csv_option("--trajectory", cfg.trajectory, trajectory_from_option, cfg.trajectory, cfg.duration_s)
         self.trajectory = traj
-        # a CSV trajectory sets its own length; the analytic ones run for --duration
-        self.duration_s = cfg.duration_s if is_analytic(cfg.trajectory) else \
-            min(cfg.duration_s, traj.duration_s)
+        if not is_analytic(cfg.trajectory) and traj.duration_s < cfg.duration_s:
+            # a command that ends before the run does: refused, not silently cut (nor held at its last pose)
+            raise OptionError("--trajectory", cfg.trajectory,
+                              f"must last the whole run (--duration {cfg.duration_s:g} s) but "
+                              f"lasts {traj.duration_s:g} s (its last time): give --duration {traj.duration_s:g} or "
+                              "less, or a longer CSV")
+        self.duration_s = cfg.duration_s  # the run's length (s): a CSV trajectory longer than it is run in part
         self.supervisor_limits = SupervisorLimits()
         try:
             self.legs = sample_legs(traj, self.model, period_s, self.duration_s, self.supervisor_limits.soft_margin_m)

@@ -156,7 +156,9 @@ class CsvTrajectory(PoseTrajectory):
     """Timed poses from a CSV file, interpolated by a natural cubic spline (continuous acceleration).
 
     Header ``t,x,y,z,alpha,beta,gamma``: seconds, metres from home, degrees. Times must start at
-    0 and strictly increase; at least two rows.
+    0 and strictly increase; at least two rows. The spline passes through every row with zero
+    acceleration at the first and the last (natural end conditions). A run must not outlast it:
+    ``RunSetup`` refuses a CSV shorter than ``--duration``.
     """
 
     def __init__(self, path: str | Path):

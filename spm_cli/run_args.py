@@ -43,8 +43,11 @@ def add_run_options(p) -> None:
     p.add_argument("--controller", default="enhanced", choices=["conventional", "enhanced", "pid"],
                    help="the servo's controller (default: enhanced SMC, the paper's)")
     p.add_argument("--trajectory", default="paper", metavar="paper|aggressive|FILE.csv",
-                   help="command: eq. (21), a ~1 Hz workspace-spanning motion, or a CSV of timed poses "
-                        "(header t,x,y,z,alpha,beta,gamma: s, m from home, deg)")
+                   help="command: eq. (21), a ~1 Hz workspace-spanning motion (aggressive:F at F Hz, at most "
+                        "1.2), or a CSV of timed poses (header t,x,y,z,alpha,beta,gamma: s from 0, strictly "
+                        "increasing; m from home; deg), interpolated by a natural cubic spline through every row "
+                        "(continuous velocity and acceleration, zero acceleration at the first and last row); a CSV "
+                        "must last the whole --duration")
     p.add_argument("--disturbance", default="forces", metavar="forces|base-motion|none|FILE.csv",
                    help="eq. (22.a) forces at the centroid, eq. (22.b) base motion, nothing, or a CSV table")
     p.add_argument("--duration", type=limited("--duration"), default=10.0,

@@ -33,7 +33,8 @@ class Study:
                        help="the study seed; each draw's seeds derive from it (numpy SeedSequence)")
         p.add_argument("--controllers", default=None, help="comma list of enhanced,conventional,pid")
         p.add_argument("--trajectories", default=None,
-                       help="comma list of paper, aggressive, aggressive:F (Hz), FILE.csv")
+                       help="comma list of paper, aggressive, aggressive:F (Hz), FILE.csv (a CSV: as in spm simulate "
+                            "--help, spline-interpolated, lasting the whole --duration)")
         p.add_argument("--payload-errors", default=None,
                        help="comma list of payload error fractions or uniform:A:B ranges drawn per draw")
         p.add_argument("--disturbance-scales", default=None,

@@ -124,7 +124,9 @@ class Sweep:
                        help="parallel simulations of the local process pool (default: every core)")
         add_scheduler(p)
         p.add_argument("--controllers", default=None, help="comma list of conventional,enhanced,pid,frozen")
-        p.add_argument("--trajectories", default=None, help="comma list of paper,aggressive,FILE.csv")
+        p.add_argument("--trajectories", default=None, help="comma list of paper,aggressive,FILE.csv (a CSV: as in "
+                                                               "spm simulate --help, spline-interpolated, lasting the "
+                                                               "whole --duration)")
         p.add_argument("--ages", default=None, help="constant snapshot ages in ms (comma list, must include 0)")
         p.add_argument("--disturbances", default=None, help="comma list of forces,base-motion,none,FILE.csv")
         p.add_argument("--payload-errors", default=None, help="comma list of payload error fractions")

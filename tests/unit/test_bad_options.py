@@ -57,6 +57,7 @@ FIXTURE_FILES = {
     "bad_header.csv": "time,x,y\n0,0,0\n",
     "bad_row.csv": CSV_HEAD + "0,0,0,0,0,0,0\n1,0,abc,0,0,0,0\n",
     "stroke.csv": CSV_HEAD + "0,0,0,0,0,0,0\n1,0.5,0,0,0,0,0\n",  # 0.5 m off home: far outside the stroke
+    "short.csv": CSV_HEAD + "0,0,0,0,0,0,0\n1,0,0,0.001,0,0,0\n",  # a valid command of 1 s: shorter than the run
     "binary.csv": b"\xff\xfe\x00\x81 not text\n",
     "dist_nan.csv": DIST_HEAD + "0,0,0,0,0,0,0,0,0,0\n1,nan,0,0,0,0,0,0,0,0\n",
     "not_json.json": "{not json",
@@ -144,8 +145,9 @@ class V:
 
 
 TRAJ = ["{FIX}/missing.csv", "{FIX}/bad_header.csv", "{FIX}/stroke.csv", "{FIX}/binary.csv", "{FIX}/empty_dir",
-        "aggressive:0", "aggressive:abc", "aggressive:2"]
-TRAJ_SHORT = ["{FIX}/missing.csv", "{FIX}/stroke.csv"]
+        "aggressive:0", "aggressive:abc", "aggressive:2",
+        "{FIX}/short.csv"]  # 1 s of command for the default 10 s run: refused, not cut
+TRAJ_SHORT = ["{FIX}/missing.csv", "{FIX}/stroke.csv", "{FIX}/short.csv"]
 DIST = ["bogus", "{FIX}/dist_nan.csv", "{FIX}/binary.csv"]
 DIST_SHORT = ["bogus", "{FIX}/dist_nan.csv"]
 OUT_DIR = ["{FIX}/a_file.txt", "{FIX}/a_file.txt/sub"]  # an existing file; a path under a file
@@ -231,7 +233,8 @@ BAD_VALUES: dict[tuple[str, str], list] = {
     ("soak", "--disturbance"): DIST_SHORT,
     ("sweep", "--out"): OUT_DIR,
     ("sweep", "--controllers"): [V("enhanced,lqr", expect="lqr"), ""],
-    ("sweep", "--trajectories"): [V("paper,{FIX}/missing.csv", expect="{FIX}/missing.csv"), "{FIX}/stroke.csv"],
+    ("sweep", "--trajectories"): [V("paper,{FIX}/missing.csv", expect="{FIX}/missing.csv"), "{FIX}/stroke.csv",
+                                  "{FIX}/short.csv"],  # 1 s against --quick's 2 s runs
     ("sweep", "--ages"): ["0,abc", V("0,-1", expect="-1"), V("5,10", expect="(5.0, 10.0)"), ""],
     ("sweep", "--disturbances"): [V("forces,bogus", expect="bogus"), ""],
     ("sweep", "--payload-errors"): [V("0,2", expect="2"), "0,nan"],
@@ -246,7 +249,7 @@ BAD_VALUES: dict[tuple[str, str], list] = {
     ("study", "--out"): OUT_DIR,
     ("study", "--controllers"): [V("enhanced,lqr", expect="lqr"), "enhanced,enhanced", ""],
     ("study", "--trajectories"): [V("paper,{FIX}/missing.csv", expect="{FIX}/missing.csv"), "{FIX}/stroke.csv",
-                                  "aggressive:2"],
+                                  "aggressive:2", "{FIX}/short.csv"],
     ("study", "--payload-errors"): [V("0,2", expect="2"), "abc", "uniform:0.2:0.1", "uniform:0:x", ""],
     ("study", "--disturbance-scales"): ["-1", "uniform:0:11", "nan"],
     ("study", "--timing"): ["bogus", "uniform:5:1"],
@@ -266,8 +269,9 @@ RANGES: dict[tuple[str, str], list] = {
 
 # more bad values, for combinations with other options (which a type cannot know about)
 EXTRA: dict[tuple[str, str], list] = {
-    ("simulate", "--duration"): ["20"],  # the paper's trajectory is defined for 10 s
-    ("launch", "--duration"): ["20"],
+    ("simulate", "--duration"): ["20",  # the paper's trajectory is defined for 10 s
+                                 V("5", extra=("--trajectory", "{FIX}/short.csv"))],  # a CSV of 1 s: not cut
+    ("launch", "--duration"): ["20", V("3", extra=("--trajectory", "{FIX}/short.csv"))],
     ("demo", "--duration"): ["20"],
     ("sweep", "--duration"): ["20", V("20", extra=("--real",))],
     ("sweep", "--controllers"): [V("frozen", extra=("--real",))],  # the real system has no frozen controller

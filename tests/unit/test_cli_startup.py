@@ -47,3 +47,14 @@ def test_bench_sections_are_named_in_the_command_line():
     from spm_cli.commands.bench import SECTION_NAMES
 
     assert tuple(sorted(SECTIONS)) == SECTION_NAMES
+
+
+@pytest.mark.parametrize("cmd", ["simulate", "launch", "sweep", "study"])
+def test_trajectory_help_documents_the_csv_spline_and_length(cmd):
+    """How a CSV trajectory is interpolated, and that it must last the run, is in --help (issue 14)."""
+    from spm_cli.main import build_parser
+
+    sub = dict(build_parser()._subparsers._group_actions[0].choices)[cmd]
+    opt = "--trajectory" if cmd in ("simulate", "launch") else "--trajectories"
+    (action,) = [a for a in sub._actions if opt in a.option_strings]
+    assert "spline" in action.help and "--duration" in action.help

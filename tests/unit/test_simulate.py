@@ -92,6 +92,21 @@ def test_a_command_that_leaves_the_stroke_is_refused_with_time_and_leg(tmp_path)
     assert "leaves the stroke" in msg and " at t = " in msg and "leg " in msg and "--trajectory" in msg
 
 
+def test_a_csv_shorter_than_the_run_is_refused_naming_both_lengths(tmp_path):
+    f = tmp_path / "short.csv"
+    f.write_text("t,x,y,z,alpha,beta,gamma\n0,0,0,0,0,0,0\n1,0,0,0.001,0,0,0\n2.5,0,0,0,0,0,0\n")
+    with pytest.raises(OptionError) as e:
+        SimulationSetup(RunOptions(trajectory=str(f), duration_s=4.0))
+    msg = str(e.value)
+    assert msg.startswith(f"parameter --trajectory = {str(f)!r}: ")
+    assert "--duration 4 s" in msg and "lasts 2.5 s" in msg  # both lengths
+    assert len(msg.splitlines()) == 1
+    s = SimulationSetup(RunOptions(trajectory=str(f), duration_s=2.5))  # as long as the run: accepted
+    assert s.duration_s == 2.5
+    s = SimulationSetup(RunOptions(trajectory=str(f), duration_s=1.0))  # longer than the run: its first second
+    assert s.duration_s == 1.0
+
+
 def test_spm_simulate_json_has_the_promised_keys(tmp_path):
     p = subprocess.run([sys.executable, "-m", "spm_cli.main", "simulate", "--duration", "1", "--json", "--out",
                         str(tmp_path / "run")], capture_output=True, text=True, timeout=600)
