@@ -130,9 +130,27 @@ def endpoints_list(name: str, value, *, error: type[ValidationError] = OptionErr
 
 
 def directory_path(name: str, value, *, error: type[ValidationError] = OptionError) -> str | None:
-    """A directory to write into, created later if missing: refuse a non-path, an existing file or a file on its path.
+    """A directory to write into, created later if missing: refuse what could not be written, before anything runs.
 
-    ``None`` or ``""`` (not given) pass through as ``None``.
+    Refused: a non-path, an existing file, a file on its path, and a directory this user cannot
+    write into (the directory itself if it exists, else its deepest existing ancestor, where it
+    would be created). Writability is tried, not inferred from permission bits (root, read-only
+    mounts, ``/proc``): an empty directory is made there and removed at once, so a refusal
+    leaves nothing behind and an acceptance leaves the directory as it was.
+
+    Parameters
+    ----------
+    name : str
+        The option (``"--out"``).
+    value : str, Path or None
+        The path; ``None`` or ``""`` (not given) pass through as ``None``.
+    error : type
+        The ValidationError subclass raised.
+
+    Returns
+    -------
+    str or None
+        The path as given (a string).
     """
     if value is None or value == "":
         return None
@@ -141,11 +159,24 @@ def directory_path(name: str, value, *, error: type[ValidationError] = OptionErr
     p = Path(value)
     if p.exists() and not p.is_dir():
         raise error(name, str(value), "must be a directory, not an existing file")
-    for parent in p.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise error(name, str(value), f"must be a directory path ({str(parent)!r} is a file)")
-            break
+    target = p if p.is_dir() else None
+    if target is None:
+        for parent in p.parents:
+            if parent.exists():
+                if not parent.is_dir():
+                    raise error(name, str(value), f"must be a directory path ({str(parent)!r} is a file)")
+                target = parent
+                break
+    if target is not None:
+        import os
+        import tempfile
+
+        try:
+            os.rmdir(tempfile.mkdtemp(prefix=".spm-write-check-", dir=target))
+        except OSError as e:
+            where = "it" if target == p else f"{str(target)!r}, where it would be created"
+            raise error(name, str(value), f"must be a directory this user can write into; nothing can be created in "
+                                          f"{where} ({e.strerror or type(e).__name__})") from None
     return str(value)
 
 

@@ -151,6 +151,8 @@ TRAJ_SHORT = ["{FIX}/missing.csv", "{FIX}/stroke.csv", "{FIX}/short.csv"]
 DIST = ["bogus", "{FIX}/dist_nan.csv", "{FIX}/binary.csv"]
 DIST_SHORT = ["bogus", "{FIX}/dist_nan.csv"]
 OUT_DIR = ["{FIX}/a_file.txt", "{FIX}/a_file.txt/sub"]  # an existing file; a path under a file
+# directories nothing can be created in, even by root: /sys refuses mkdir (EPERM), /proc has no such entry
+UNWRITABLE = ["/sys/spm-unwritable", "/proc/spm-unwritable/sub"]
 NAMESPACE = ["a/*", "a/**/b", "x$y", "a//b", ""]
 NAMESPACE_SHORT = ["a/**/b", ""]
 ENDPOINT = ["garbage", "tcp/10.1.2.3:7447", "tcp/127.0.0.1:99999"]  # malformed; not loopback; bad port
@@ -176,8 +178,8 @@ BAD_VALUES: dict[tuple[str, str], list] = {
     ("model", "--twist"): ["0,0,0,0,0,inf", "a,b,c,d,e,f"],
     ("simulate", "--trajectory"): TRAJ,
     ("simulate", "--disturbance"): DIST,
-    ("simulate", "--plot"): OUT_DIR,
-    ("simulate", "--out"): OUT_DIR,
+    ("simulate", "--plot"): OUT_DIR + UNWRITABLE,
+    ("simulate", "--out"): OUT_DIR + UNWRITABLE,
     ("simulate", "--staleness"): STALENESS,
     ("simulate", "--drive"): DRIVE,
     ("simulate", "--drive-option"): DRIVE_OPTION,
@@ -210,7 +212,7 @@ BAD_VALUES: dict[tuple[str, str], list] = {
     ("dynamics-server", "--publish-delay"): DELAY[:1] + DELAY[3:],
     ("dynamics-server", "--extra-compute"): DELAY[1:3],
     ("dynamics-server", "--server-id"): ["", "x" * 65],
-    ("dynamics-server", "--run-dir"): OUT_DIR,
+    ("dynamics-server", "--run-dir"): OUT_DIR + UNWRITABLE[:1],
     ("dynamics-server", "--auth-file"): AUTH[:1] + AUTH[3:] + AUTH_SHORT[1:2],
     ("servo", "--auth-file"): AUTH_SHORT,
     ("credentials", "directory"): ["{FIX}/a_file.txt", "{FIX}/a_dir_with_creds"],
@@ -229,9 +231,9 @@ BAD_VALUES: dict[tuple[str, str], list] = {
     ("monitor", "--auth-file"): AUTH[:2] + AUTH[4:],
     # paper: defined for 10 s, not for --minutes 10
     ("soak", "--trajectory"): ["{FIX}/bad_row.csv", "{FIX}/binary.csv", "paper", "aggressive:nan"],
-    ("soak", "--out"): OUT_DIR,
+    ("soak", "--out"): OUT_DIR + UNWRITABLE[:1],
     ("soak", "--disturbance"): DIST_SHORT,
-    ("sweep", "--out"): OUT_DIR,
+    ("sweep", "--out"): OUT_DIR + UNWRITABLE[1:],
     ("sweep", "--controllers"): [V("enhanced,lqr", expect="lqr"), ""],
     ("sweep", "--trajectories"): [V("paper,{FIX}/missing.csv", expect="{FIX}/missing.csv"), "{FIX}/stroke.csv",
                                   "{FIX}/short.csv"],  # 1 s against --quick's 2 s runs
@@ -246,7 +248,7 @@ BAD_VALUES: dict[tuple[str, str], list] = {
                         V("{FIX}/study_draws.toml", names=("--draws",)),
                         V("{FIX}/study_payload.toml", names=("--payload-errors",)),
                         "{FIX}/study_bad.yaml", "{FIX}/study_list.yaml", "{FIX}/a_file.txt", "{FIX}/binary.csv"],
-    ("study", "--out"): OUT_DIR,
+    ("study", "--out"): OUT_DIR + UNWRITABLE[:1],
     ("study", "--controllers"): [V("enhanced,lqr", expect="lqr"), "enhanced,enhanced", ""],
     ("study", "--trajectories"): [V("paper,{FIX}/missing.csv", expect="{FIX}/missing.csv"), "{FIX}/stroke.csv",
                                   "aggressive:2", "{FIX}/short.csv"],
@@ -272,6 +274,8 @@ EXTRA: dict[tuple[str, str], list] = {
     ("simulate", "--duration"): ["20",  # the paper's trajectory is defined for 10 s
                                  V("5", extra=("--trajectory", "{FIX}/short.csv"))],  # a CSV of 1 s: not cut
     ("launch", "--duration"): ["20", V("3", extra=("--trajectory", "{FIX}/short.csv"))],
+    ("launch", "--out"): UNWRITABLE[:1],  # unwritable: refused before either process starts
+    ("launch", "--plot"): UNWRITABLE[1:],
     ("demo", "--duration"): ["20"],
     ("sweep", "--duration"): ["20", V("20", extra=("--real",))],
     ("sweep", "--controllers"): [V("frozen", extra=("--real",))],  # the real system has no frozen controller
