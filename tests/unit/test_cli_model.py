@@ -58,21 +58,29 @@ def test_bad_input_one_line_exit_2(args, needle):
     assert needle in p.stderr and len(p.stderr.strip().splitlines()) == 1
 
 
-def _keys(d, prefix=""):
+def _keys(d):
     for k, v in d.items():
         yield k
         if isinstance(v, dict):
             yield from _keys(v)
 
 
-def test_geometry_without_json_is_a_table_for_a_reader():
-    text = spm("geometry").stdout
+def spm_here(capsys, *args) -> str:
+    """``spm ARGS`` in this process (no interpreter start-up): its stdout."""
+    from spm_cli.main import main
+
+    capsys.readouterr()
+    assert main(list(args)) == 0
+    return capsys.readouterr().out
+
+
+def test_geometry_without_json_is_a_table_for_a_reader(capsys):
+    text = spm_here(capsys, "geometry")
     with pytest.raises(json.JSONDecodeError):
         json.loads(text)  # not raw JSON any more
-    full = json.loads(spm("geometry", "--json").stdout)
+    full = json.loads(spm_here(capsys, "geometry", "--json"))
     assert "joint centres (m)" in text and "leg 6" in text
-    lines = text.splitlines()
-    assert max(len(x) for x in lines) <= 170
+    assert max(len(x) for x in text.splitlines()) <= 170
     shown = {k for k in _keys(full) if k in text}
     # every parameter is named (the joint centres, com and inertia as columns)
     assert set(_keys(full)) - shown <= {"base_joints_m", "platform_joints_m", "inertia_kgm2", "com_m"}
@@ -81,8 +89,9 @@ def test_geometry_without_json_is_a_table_for_a_reader():
     assert f"leg 1             {b1[0]:+10.4f} {b1[1]:+10.4f}" in text
 
 
-def test_model_takes_and_gives_degrees(model):
-    out = json.loads(spm("model", "--pose", "0.01,-0.02,0.005,1,2,-3", "--twist", "0.1,0,0,0,5,0", "--json").stdout)
+def test_model_takes_and_gives_degrees(model, capsys):
+    out = json.loads(spm_here(capsys, "model", "--pose", "0.01,-0.02,0.005,1,2,-3", "--twist", "0.1,0,0,0,5,0",
+                              "--json"))
     assert out["pose_offset"] == {"x_m": 0.01, "y_m": -0.02, "z_m": 0.005, "alpha_deg": 1.0, "beta_deg": 2.0,
                                   "gamma_deg": -3.0}
     ab = out["pose_absolute"]
@@ -92,12 +101,13 @@ def test_model_takes_and_gives_degrees(model):
     assert out["twist"]["wy_degps"] == 5.0
     # the twist's angular rates are degrees/s: the model gets them in rad/s
     pose = model.home + np.array([0.01, -0.02, 0.005, *np.radians([1, 2, -3])])
-    d = model.joint_dynamics(pose, np.array([0.1, 0, 0, 0, np.radians(5.0), 0]))
-    assert np.allclose(out["V"], d.V, atol=1e-9)
-    ldot, _ = model.leg_rates(pose, np.array([0.1, 0, 0, 0, np.radians(5.0), 0]))
-    assert np.allclose(out["leg_rates_mps"], ldot, atol=1e-12)
-    text = spm("model", "--pose", "0,0,0,0,0,2").stdout
-    assert text.splitlines()[0].startswith("pose (absolute): x_m 0, y_m 0, z_m ") and "gamma_deg 2" in text
-    assert "rad" not in text.splitlines()[0]
-    helptext = spm("model", "--help").stdout
-    assert "degrees" in helptext and "degrees/s" in helptext
+    twist = np.array([0.1, 0, 0, 0, np.radians(5.0), 0])
+    assert np.allclose(out["V"], model.joint_dynamics(pose, twist).V, atol=1e-9)
+    assert np.allclose(out["leg_rates_mps"], model.leg_rates(pose, twist)[0], atol=1e-12)
+    first = spm_here(capsys, "model", "--pose", "0,0,0,0,0,2").splitlines()[0]
+    assert first.startswith("pose (absolute): x_m 0, y_m 0, z_m ") and first.endswith("gamma_deg 2")
+    from spm_cli.main import build_parser
+
+    sub = dict(build_parser()._subparsers._group_actions[0].choices)["model"]
+    helps = {a.dest: a.help for a in sub._actions}
+    assert "degrees" in helps["pose"] and "degrees/s" in helps["twist"] and "degrees" in sub.description

@@ -269,11 +269,17 @@ def _first_block(text: str) -> str:
     return body[: body.index("\n")]
 
 
-def test_run_report_opens_with_the_verdict_then_figures_then_tables(sim_dir):
+@pytest.fixture(scope="module")
+def sim_report(sim_dir) -> dict:
+    """``spm report`` of the 1 s paper run, once for the tests of its text: ``{"out", "html", "md"}``."""
+    out = report_json(sim_dir)
+    return {"out": out, "html": Path(out["html"]).read_text(), "md": Path(out["markdown"]).read_text()}
+
+
+def test_run_report_opens_with_the_verdict_then_figures_then_tables(sim_dir, sim_report):
     from experiments.study import CLAIMS, CLAIMS_OF
 
-    out = report_json(sim_dir)
-    text = Path(out["html"]).read_text()
+    text = sim_report["html"]
     heads = _h2(text)
     assert heads[0].startswith("Verdict")
     assert heads.index("Figures") == 1 and heads.index("Headline numbers") == 2
@@ -291,7 +297,7 @@ def test_run_report_opens_with_the_verdict_then_figures_then_tables(sim_dir):
     assert verdicts["inside_boundary_layer"] == "met" and verdicts["no_saturation_after_start"] == "met"
     summary = json.loads((sim_dir / "summary.json").read_text())
     assert f"max |s| {summary['max_abs_s']:.4f} m/s" in html.unescape(text)  # this run's figure beside the claim
-    md = Path(out["markdown"]).read_text()
+    md = sim_report["md"]
     assert md.index("## Verdict") < md.index("## Figures") < md.index("## Headline numbers") < md.index("## Settings")
 
 
@@ -335,6 +341,7 @@ def stopped_dir(tmp_path_factory) -> Path:
     """A run the supervisor stops: PID under the base motion (22.b) hits leg 4's soft limit at t = 3.929 s."""
     d = tmp_path_factory.mktemp("report-stopped") / "pid"
     simulate(RunOptions(controller="pid", disturbance="base-motion", duration_s=4.0, out_dir=str(d)))
+    _placeholder_figures(d)  # its text is the subject, not its figures
     return d
 
 
@@ -362,9 +369,9 @@ def test_a_stopped_run_report_says_so_first_with_reason_time_dynamics_and_ticks(
     assert md.split("\n", 2)[2].startswith("> **STOPPED by the supervisor** at t = 3.929 s")
 
 
-def test_peak_force_is_labelled_commanded_and_applied(stopped_dir, sim_dir):
+def test_peak_force_is_labelled_commanded_and_applied(sim_dir, sim_report):
     summary = json.loads((sim_dir / "summary.json").read_text())
-    text = html.unescape(Path(report_json(sim_dir)["html"]).read_text())
+    text = html.unescape(sim_report["html"])
     assert f"<td>peak force commanded (any leg)</td><td>{summary['peak_force_n']:.1f} N</td>" in text
     assert (f"<td>peak force applied (each command limited to the drive's {summary['drive_peak_force_n']:g} N peak)"
             f"</td><td>{summary['peak_force_applied_n']:.1f} N</td>") in text
@@ -372,9 +379,9 @@ def test_peak_force_is_labelled_commanded_and_applied(stopped_dir, sim_dir):
     assert f"peak commanded force {summary['peak_force_n']:.1f} N (any leg), applied at most" in text  # Fig. 6
 
 
-def test_the_start_offset_of_trajectory_21_is_explained_beside_the_max_error(sim_dir):
+def test_the_start_offset_of_trajectory_21_is_explained_beside_the_max_error(sim_dir, sim_report):
     s = json.loads((sim_dir / "summary.json").read_text())
-    text = html.unescape(Path(report_json(sim_dir)["html"]).read_text())
+    text = html.unescape(sim_report["html"])
     assert abs(s["max_error"]["z_mm"] + s["start_error"]["z_mm"]) < 1e-9  # the max z error is the start offset
     assert "<td>max |e| after the first 0.1 s</td>" in text
     assert f">{s['max_error_steady']['z_mm']:.3f}<" in text
@@ -400,9 +407,17 @@ def test_start_offset_text_of_other_commands():
     assert report.start_offset_text({}) is None
 
 
+def _placeholder_figures(d: Path) -> None:
+    """Placeholder PNGs in ``d/plots``: a test of the report's text need not wait for the figures to be drawn."""
+    (d / "plots").mkdir(exist_ok=True)
+    for name in (*report.PAPER_FIGURES, *report.TIMING_FIGURES):
+        (d / "plots" / name).write_bytes(PNG_SIGNATURE + b"not drawn: a placeholder")
+
+
 def test_launch_report_has_no_rows_of_nulls_and_says_how_it_ended(sim_dir, tmp_path):
     d = tmp_path / "launch"
     _fake_launch_dir(d, sim_dir)
+    _placeholder_figures(d)  # the text is the subject here (test_launch_run_report draws the figures)
     s = json.loads((d / "summary.json").read_text())
     s.update({"interrupted_by": None, "left_running": [], "exit_code": 4, "rearms": None,
               "phases_s": {"startup": 4.25, "run": 0.31, "summary": 0.42},
