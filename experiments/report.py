@@ -1209,6 +1209,14 @@ def _study_report(d: Path, replot: bool):
 
     if any(isinstance(c.get("tolerance_ms"), dict) for c in cells):
         blocks.append(("h", 2, "Staleness tolerance"))
+        ages = spec.get("tolerance_ages_ms") if isinstance(spec.get("tolerance_ages_ms"), list) else []
+        if ages:
+            from .sweep import grid_text
+
+            blocks.append(("p", "Each draw's tolerance: the largest constant snapshot age of the grid "
+                                f"{grid_text(ages)} at which the RMS position error stays within 10% of age 0's, at "
+                                "every age of the grid up to it; the true limit lies between it and the grid's next "
+                                "age (no finer than the grid)."))
         trow = []
         for c in cells:
             t = c.get("tolerance_ms") if isinstance(c.get("tolerance_ms"), dict) else {}

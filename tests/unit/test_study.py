@@ -219,6 +219,7 @@ def test_the_study_report_draws_intervals_as_bands(quick, tmp_path, monkeypatch)
     assert "Claims" in text and "inside_boundary_layer" in text and "95% Wilson" in text
     assert text.count('<img src="data:image/png;base64,') == len(S_FIGS)  # self-contained
     assert (out / "report.md").is_file()
+    assert "the largest constant snapshot age of the grid 0, 200 ms at which" in text  # the grid it was resolved on
     # every interval is a band: one fill_between per controller and panel, across the three payload errors
     import matplotlib.axes
 
