@@ -41,8 +41,7 @@ from servo_loop import options as run_limits
 from spm_model import OptionError
 
 from . import metrics
-
-CREDENTIALS_DIR = "credentials"  # RUN_DIR/credentials/: the run's credentials.json and users.txt, owner only
+from .run_dirs import CREDENTIALS_DIR, default_run_dir
 
 #: ``spm launch`` / ``spm demo`` exit codes (documented in docs/experiments.md)
 EXIT_OK = 0  # the run ended at its end (or on the user's stop, then EXIT_INTERRUPTED)
@@ -179,8 +178,7 @@ class Child:
 def _run_dir(opts: LaunchOptions) -> Path:
     if opts.out_dir:
         return Path(opts.out_dir)
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    return Path("runs") / f"launch-{stamp}-{os.getpid()}"
+    return default_run_dir(time.strftime("%Y%m%d-%H%M%S"), os.getpid())
 
 
 def launch(opts: LaunchOptions, log=lambda s: print(s, file=sys.stderr), watch=None) -> dict:
