@@ -193,71 +193,100 @@ class Credentials:
 COMMANDS = [Launch(), Servo(), DynamicsServer(), Credentials()]
 
 
+MONITOR_EPILOG = """\
+what it watches: by default the newest launch run directory under runs/ (where
+spm launch puts its runs); --run-dir DIR one of your own (spm launch --out DIR;
+it need not exist yet); --next the first run directory made after the monitor
+started; --connect with --namespace a system started by hand. It waits until
+the run is ready and ends by itself within 2 s of the run's end, leaving the
+final figures on the terminal. On a terminal: one screen of 80 columns (q or
+Ctrl-C leaves); otherwise a line a second; --json: one object at the end.
+
+exit codes:
+  0    watched the run live until it ended (or for --duration)
+  2    bad input, refused before anything started
+  5    the run had already ended (or was abandoned) before it could be watched
+  6    --duration ran out before the run went live
+  130  left before the run's end (Ctrl-C, q, SIGTERM)
+"""
+
+
 class Monitor:
     name = "monitor"
-    help = "show a running system's telemetry live (loop timing, staleness, errors, s, drive state)"
+    help = ("show a run live on one 80-column screen (loop timing, staleness, tracking errors, s against the "
+            "boundary layer, drive and supervisor, stalls)")
 
     def add_arguments(self, p):
-        p.add_argument("--run-dir", default=None, help="the run directory of a running spm launch")
-        p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT", help="zenoh endpoint(s)")
+        import argparse
+        import textwrap
+
+        p.formatter_class = argparse.RawDescriptionHelpFormatter  # the epilog's table as written
+        p.description = textwrap.fill(self.help, 80)
+        p.epilog = MONITOR_EPILOG  # experiments.monitor.EXIT_CODES (tests/unit/test_monitor.py keeps them equal)
+        p.add_argument("--run-dir", default=None, metavar="DIR",
+                       help="the run directory of an spm launch (default: the newest under runs/); waits for it to "
+                            "exist and get ready")
+        p.add_argument("--next", action="store_true",
+                       help="wait for the next run: the first launch run directory under runs/ made after now")
+        p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                       help="zenoh endpoint(s) of a system started by hand (with --namespace)")
         p.add_argument("--namespace", default=None, help="key namespace (with --connect)")
-        p.add_argument("--auth-file", default=None, help="the run's credentials file (default with --run-dir: the "
-                                                          "run's own, from launch.json); the monitor's role publishes "
-                                                          "nothing")
+        p.add_argument("--auth-file", default=None, help="the run's credentials file (default with a run directory: "
+                                                          "the run's own, from launch.json); the monitor's role "
+                                                          "publishes nothing")
         p.add_argument("--duration", type=_number("--duration", 0, 86400, "s", lo_open=True), default=None,
-                       help="stop after this many seconds (default: until Ctrl-C)")
+                       help="give up after this many seconds, the wait for the run included (default: until the "
+                            "run ends)")
         add_json(p)
 
     def run(self, args):
-        from experiments.monitor import endpoints_of, monitor
+        from pathlib import Path
+
+        from experiments import run_dirs
+        from experiments.monitor import Target, display_for, read_launch_info, watch
         from protocol.keys import validate_namespace
         from protocol.zenoh_config import secure_settings
         from spm_model import OptionError
 
         from ..main import emit_json
 
-        if args.run_dir:
-            info = _launch_info(args.run_dir)
-            try:
-                eps, ns = endpoints_of(args.run_dir)
-                validate_namespace(ns)
-            except OptionError as e:
-                if e.name == "--run-dir":
-                    raise
-                raise OptionError("--run-dir", args.run_dir, f"launch.json: {e}") from None
-            if args.auth_file is None:
-                args.auth_file = info.get("credentials") or info["options"].get("auth_file")
-        elif args.connect and args.namespace is not None:
-            eps, ns = args.connect, validate_namespace(args.namespace)
+        if args.run_dir is not None and args.connect:
+            raise OptionError("--connect", ",".join(args.connect), "cannot be combined with --run-dir: give one")
+        if args.next and (args.run_dir is not None or args.connect):
+            name, value = ("--run-dir", args.run_dir) if args.run_dir is not None else ("--connect", args.connect[0])
+            raise OptionError(name, value, "cannot be combined with --next (which waits for the next run "
+                                           "directory under runs/)")
+        if args.namespace is not None and not args.connect:
+            raise OptionError("--namespace", args.namespace, "needs --connect (a run directory names its own)")
+        if args.connect:
+            if args.namespace is None:
+                raise OptionError("--connect", args.connect[0], "needs --namespace")
+            ns = validate_namespace(args.namespace)
+            # endpoints and credentials checked before connecting
+            secure_settings(args.auth_file, role="monitor", namespace=ns, listen=(), connect=tuple(args.connect))
+            target = Target("connect", endpoints=tuple(args.connect), namespace=ns, auth_file=args.auth_file)
         else:
-            raise OptionError("--run-dir", None, "give --run-dir, or --connect with --namespace")
-        # endpoints and credentials checked before connecting
-        secure_settings(args.auth_file, role="monitor", namespace=ns, listen=(), connect=tuple(eps))
-        res = monitor(eps, ns, args.duration, args.json, auth_file=args.auth_file)
+            if args.auth_file is not None:
+                secure_settings(args.auth_file, role="monitor", listen=(), connect=())
+            run_dir = None
+            if args.run_dir is not None:
+                run_dir = Path(args.run_dir)
+                up = next((q for q in (run_dir, *run_dir.parents) if q.exists()), None)
+                if up is not None and not up.is_dir():
+                    raise OptionError("--run-dir", args.run_dir, "must be a run directory, or a path where spm launch "
+                                                                 f"--out can make one ({up} is not a directory)")
+                if run_dirs.launch_run_dirs(run_dir):
+                    raise OptionError("--run-dir", args.run_dir, "holds run directories (launch-*) itself: give one "
+                                                                 "of them, or leave --run-dir out for the newest")
+                state, _ = run_dirs.run_status(run_dir)
+                if state == "ready":
+                    read_launch_info(run_dir)  # a malformed launch.json is refused before anything is shown
+            pick = "given" if run_dir is not None else ("next" if args.next else "newest")
+            target = Target(pick, run_dir=run_dir, auth_file=args.auth_file)
+        res = watch(target, args.duration, display_for(args.json))
         if args.json:
             emit_json(res)
-        return 0
-
-
-def _launch_info(run_dir) -> dict:
-    """``RUN_DIR/launch.json``, checked: an object with a namespace and the launch options."""
-    import json
-    from pathlib import Path
-
-    from spm_model import OptionError
-
-    p = Path(run_dir) / "launch.json"
-    if not p.is_file():
-        raise OptionError("--run-dir", run_dir, "must hold the launch.json of a running spm launch")
-    try:
-        d = json.loads(p.read_text())
-    except (OSError, ValueError) as e:
-        raise OptionError("--run-dir", run_dir, f"launch.json is not readable JSON ({e})") from None
-    if not (isinstance(d, dict) and isinstance(d.get("namespace"), str) and isinstance(d.get("options"), dict)
-            and isinstance(d.get("endpoints", {}), dict)):
-        raise OptionError("--run-dir", run_dir, "launch.json must be an object with namespace, endpoints and "
-                                                   "options (written by spm launch)")
-    return d
+        return res["exit_code"]  # experiments.monitor.EXIT_*: documented in docs/experiments.md and above
 
 
 COMMANDS.append(Monitor())

@@ -113,7 +113,7 @@ BASE = {
     "sweep": ["--out", "out", "--quick", "--no-progress"],
     "study": ["--out", "out", "--quick", "--no-progress"],
     "servo": ["--run-dir", "run"],
-    "monitor": ["--connect", "tcp/127.0.0.1:9", "--namespace", "spm", "--duration", "1"],
+    "monitor": ["--duration", "1"],  # the newest run directory under runs/: none in a case's directory
     "dynamics-server": ["--run-dir", "dyn", "--no-auth"],
 }
 POSITIONALS = {"report": ["rep"], "credentials": ["cr"]}  # valid positional arguments, replaced by a positional's bad value
@@ -216,15 +216,20 @@ BAD_VALUES: dict[tuple[str, str], list] = {
     ("credentials", "--tls-cert"): [V("{FIX}/missing.pem", extra=("--tls-ca", "{FIX}/a_file.txt", "--tls-key",
                                                                   "{FIX}/a_file.txt"))],
     ("credentials", "--tls-key"): [V("{FIX}/empty_dir", extra=TLS_REST[:2] + ("--tls-ca", "{FIX}/a_file.txt"))],
-    ("monitor", "--run-dir"): ["{FIX}/empty_dir",
-                               V("rd", files=(("rd/launch.json", "{oops"),)),
-                               V("rd", files=(("rd/launch.json", BAD_LAUNCH_JSON),)),
-                               V("rd", files=(("rd/launch.json", json.dumps(
-                                   {"endpoints": {"servo": ["tcp/127.0.0.1:9"]}, "namespace": "a/*",
-                                    "options": {}})),))],
-    ("monitor", "--connect"): ENDPOINT[:2],
-    ("monitor", "--namespace"): NAMESPACE[2:3] + [""],
-    ("monitor", "--auth-file"): AUTH[:2] + AUTH[4:],
+    # a directory that does not exist yet, or has no launch.json yet, is waited for: not bad
+    ("monitor", "--run-dir"): OUT_DIR + [
+        V("rd", files=(("rd/launch.json", "{oops"),)),
+        V("rd", files=(("rd/launch.json", BAD_LAUNCH_JSON),)),
+        V("rd", files=(("rd/launch.json", json.dumps(
+            {"endpoints": {"servo": ["tcp/127.0.0.1:9"]}, "namespace": "a/*", "options": {}})),)),
+        V("rd", files=(("rd/launch-20261216-120000-1/launch.json", "{}"),)),  # the runs directory itself
+        V("rd", extra=("--next",)),
+        V("rd", expect="tcp/127.0.0.1:9", extra=("--connect", "tcp/127.0.0.1:9", "--namespace", "spm"))],
+    ("monitor", "--connect"): [V(e, extra=("--namespace", "spm")) for e in ENDPOINT[:2]] + ["tcp/127.0.0.1:9"],
+    ("monitor", "--namespace"): [V(n, extra=("--connect", "tcp/127.0.0.1:9")) for n in NAMESPACE[2:3] + [""]]
+    + ["spm"],  # without --connect
+    ("monitor", "--auth-file"): AUTH[:2] + AUTH[4:] + [V(AUTH[2], extra=("--connect", "tcp/127.0.0.1:9",
+                                                                          "--namespace", "spm"))],
     # paper: defined for 10 s, not for --minutes 10
     ("soak", "--trajectory"): ["{FIX}/bad_row.csv", "{FIX}/binary.csv", "paper", "aggressive:nan"],
     ("soak", "--out"): OUT_DIR,
