@@ -173,6 +173,9 @@ class Frame:
         Seconds since the newest telemetry was taken.
     final : dict or None
         The servo's ``servo.json``, when the run ended and it was written in time.
+    now_s : float or None
+        Monotonic time (s) of the frame, to show the newest telemetry's age when the servo runs
+        on this host (its ``time_ns`` is the same clock); None otherwise.
     record : RecordTail or None
         The servo's record read so far, when it can be (a run directory on this host): the
         stalls and the errors' RMS and largest values over every tick; else the telemetry's
@@ -187,6 +190,7 @@ class Frame:
     waited_s: float = 0.0
     silence_s: float | None = None
     final: dict | None = None
+    now_s: float | None = None
     record: RecordTail | None = None
 
 
@@ -474,7 +478,10 @@ def _status(frame: Frame) -> list:
             return [f"no telemetry for {frame.silence_s:.1f} s (the machine stalling, or the run ending)"]
         rate = tr.rate_hz()
         rate_s = f"{rate:.0f} Hz" if math.isfinite(rate) else "-"
-        return [f"telemetry {rate_s}, {tr.messages} messages; q or Ctrl-C leaves"]
+        age = ""
+        if frame.now_s is not None and tr.last is not None:  # the servo's CLOCK_MONOTONIC is this host's
+            age = f", newest {num(frame.now_s - tr.last.time_ns * 1e-9, 5, 2).strip()} s old"
+        return [f"telemetry {rate_s}, {tr.messages} messages{age}; q or Ctrl-C leaves"]
     return textwrap.wrap(frame.note, WIDTH)[:3] or [""]
 
 
@@ -916,6 +923,7 @@ class _Watch:
         tr = frame.tracker
         frame.note = f"connecting to the run's {len(eps)} endpoints ({', '.join(eps)})."
         self.display.show(frame, self.clock(), force=True)
+        _warm_imports()  # done already if the monitor waited for the run
         settings = secure_settings(auth, role="monitor", namespace=ns, listen=(), connect=tuple(eps))
         token = None
         next_check = next_record = 0.0
@@ -948,6 +956,7 @@ class _Watch:
                 if tr.last is not None:
                     frame.phase = "live"
                 frame.silence_s = now - tr.last_arrival_s if tr.last_arrival_s is not None else None
+                frame.now_s = now if self.run_dir is not None else None
                 if self.run_dir is not None and now >= next_check:  # files and processes: 10 times a second
                     next_check = now + 0.1
                     if (self.run_dir / "servo.json").is_file():
@@ -1067,12 +1076,22 @@ def _display_name(run_dir: Path) -> str:
 
 
 def _warm_imports() -> None:
-    """Import what the live phase needs (the codec compiles its kernels' dispatchers on import)."""
+    """Import what the live phase needs, and decode one telemetry message: the codec's kernels are loaded on
+    their first call (about a second here), which would otherwise hold the first screen of the run."""
     import zenoh  # noqa: F401
 
-    import protocol.codec  # noqa: F401
     import protocol.zenoh_config  # noqa: F401
     import servo_loop.drive  # noqa: F401
+    from protocol.codec import decode_telemetry, encode
+    from protocol.messages import Telemetry
+
+    global _WARM
+    if not _WARM:
+        decode_telemetry(encode(Telemetry.empty()))
+        _WARM = True
+
+
+_WARM = False  # _warm_imports has decoded its message
 
 
 def _launch_info_settled(run_dir: Path, clock, sleep) -> dict:

@@ -80,7 +80,9 @@ def test_the_live_screen_labels_every_figure_and_fits_80_columns():
     assert legs[3].split("]")[1].split() == ["3.33", "3.33"]  # |s|/s0 now and the largest seen
     scale = next(x for x in lines if x.startswith("s0 0.060 m/s"))
     assert scale[BAR_PREFIX + 1 + 20] == "0"  # the scale's zero over the bars' zero
-    assert lines[-1].startswith("telemetry")
+    assert lines[-1] == "telemetry -, 1 messages; q or Ctrl-C leaves"
+    f = live_frame(telemetry(time_ns=5_000_000_000), now_s=5.25)  # the servo on this host: its clock is ours
+    assert screen_lines(f)[-1] == "telemetry -, 1 messages, newest 0.25 s old; q or Ctrl-C leaves"
 
 
 def test_the_bar_shows_s_against_the_boundary_layer():
