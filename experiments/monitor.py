@@ -50,7 +50,7 @@ LOST_SILENCE_S = 5.0  # silence that ends the watch when nothing else can tell (
 SERVO_JSON_WAIT_S = 0.5  # after the end: how long the servo's own final figures are waited for
 END_T_MARGIN_S = 0.05  # telemetry within this of the run's duration shows its last ticks (it comes every 10 ms)
 STALL_MS = 5.0  # a wake-up later than this is a stall (servo_loop.loop.STALL_NS)
-RECORD_EVERY_S = 0.5  # how often the servo's record is read (the rows it flushed since)
+RECORD_EVERY_S = 0.25  # how often the servo's record is read (the rows it flushed since)
 
 #: ``spm monitor`` exit codes (documented in docs/experiments.md and in ``spm monitor --help``)
 EXIT_WATCHED = 0
