@@ -62,7 +62,7 @@ EXIT_CODES = {
     EXIT_WATCHED: "watched the run live until it ended (or for --duration)",
     EXIT_BAD_INPUT: "bad input, refused before anything started",
     EXIT_FINISHED: "the run had already ended (or was abandoned) before it could be watched",
-    EXIT_NEVER_LIVE: "--duration ran out before the run went live",
+    EXIT_NEVER_LIVE: "--duration ran out before any telemetry came",
     EXIT_LEFT: "left before the run's end (Ctrl-C, q, SIGTERM)",
 }
 
@@ -314,6 +314,11 @@ def num(v, width: int, decimals: int, sign: bool = False) -> str:
     return "#" * width
 
 
+def _wrap(text: str, width: int = WIDTH) -> list:
+    """``text`` in lines of at most ``width`` columns, broken at spaces only (paths stay whole if they fit)."""
+    return textwrap.wrap(text, width, break_on_hyphens=False)
+
+
 def fit(line: str, width: int = WIDTH) -> str:
     """``line`` in printable ASCII (anything else, e.g. from the wire, becomes ``?``: one column per character),
     without trailing blanks, cut to ``width`` columns."""
@@ -418,7 +423,7 @@ def screen_lines(frame: Frame) -> list:
     lines = [_title(frame)]
     if m is None:
         lines.append("")
-        lines += textwrap.wrap(frame.note, WIDTH) or [""]
+        lines += _wrap(frame.note, WIDTH) or [""]
         if frame.phase == "waiting":
             lines += ["", f"waiting for {frame.waited_s:.0f} s; q or Ctrl-C leaves"]
         return [fit(x) for x in lines[:HEIGHT]]
@@ -482,7 +487,7 @@ def _status(frame: Frame) -> list:
         if frame.now_s is not None and tr.last is not None:  # the servo's CLOCK_MONOTONIC is this host's
             age = f", newest {num(frame.now_s - tr.last.time_ns * 1e-9, 5, 2).strip()} s old"
         return [f"telemetry {rate_s}, {tr.messages} messages{age}; q or Ctrl-C leaves"]
-    return textwrap.wrap(frame.note, WIDTH)[:3] or [""]
+    return _wrap(frame.note, WIDTH)[:3] or [""]
 
 
 def final_lines(frame: Frame) -> list:
@@ -505,23 +510,24 @@ def plain_line(tracker: Tracker) -> str:
                f"missed {m.deadline_misses}{sup}")
 
 
-def finished_message(run_dir: Path, why: str) -> str:
+def finished_message(run_dir, why: str) -> str:
     """The one sentence that says a run has already ended."""
     return f"spm monitor: the run {run_dir} has already ended ({why}): nothing live to watch."
 
 
-def finished_lines(run_dir: Path, why: str, summary: dict | None, servo: dict | None) -> list:
+def finished_lines(run_dir, why: str, summary: dict | None, servo: dict | None) -> list:
     """What ``spm monitor`` says of a run that has already ended: lines of at most ``WIDTH`` columns.
 
     Parameters
     ----------
-    run_dir : Path
+    run_dir : Path or str
+        The run directory (or, without one, where the run was: ``"in namespace NS"``).
     why : str
-        How it was told (``experiments.run_dirs.run_status``).
+        How it was told (``experiments.run_dirs.run_status``, or the servo's liveliness token).
     summary, servo : dict or None
         The run's ``summary.json`` and ``servo.json``, when written.
     """
-    lines = textwrap.wrap(finished_message(run_dir, why), WIDTH)
+    lines = _wrap(finished_message(run_dir, why), WIDTH)
     s = summary or {}
     v = servo or {}
     if summary is not None:
@@ -598,7 +604,7 @@ class PlainDisplay:
         if frame.tracker.last is None:
             if frame.note != self._note:
                 self._note = frame.note
-                self._write(textwrap.wrap(frame.note, WIDTH))
+                self._write(_wrap(frame.note, WIDTH))
         elif now_s - self._last_s >= PLAIN_EVERY_S:
             self._last_s = now_s
             self._write([plain_line(frame.tracker)])
@@ -815,7 +821,8 @@ def watch(target: Target, duration_s: float | None = None, display=None, clock=t
     ----------
     target : Target
     duration_s : float or None
-        Longest time to watch (s), the wait for the run included; None: until the run ends.
+        Longest time to watch (s), counted from the moment the monitor is connected to the run
+        (waiting for the run to get ready does not count); None: until the run ends.
     display : PlainDisplay, QuietDisplay or CursesDisplay
         Where the screen goes (``display_for``); default ``PlainDisplay`` on stdout.
     clock, sleep : callables
@@ -847,7 +854,7 @@ class _Watch:
     def __init__(self, target: Target, duration_s, display, clock, sleep):
         self.target, self.display, self.clock, self.sleep = target, display, clock, sleep
         self.t0 = clock()
-        self.end_at = self.t0 + duration_s if duration_s is not None else math.inf
+        self.end_at = math.inf  # set once connected: --duration counts from there
         self.duration_s = duration_s
         self.run_dir = target.run_dir
         name = _display_name(self.run_dir) if self.run_dir is not None else \
@@ -903,8 +910,6 @@ class _Watch:
                               f"waiting for {self.run_dir}: no such directory yet (spm launch --out makes it).")
             if self._leaving():
                 return None, self.leave("left before the run went live.")
-            if now >= self.end_at:
-                return None, self.never_live()
             self.display.show(frame, now)
             if not warm:  # what connecting needs (about a second of imports), while the run gets ready
                 warm = True
@@ -914,7 +919,6 @@ class _Watch:
     def _live(self, eps, ns, run_id, auth, pid) -> dict:
         import zenoh
 
-        from protocol.codec import DecodeError, decode_telemetry
         from protocol.keys import Keys
         from protocol.zenoh_config import open_session, secure_settings
 
@@ -923,7 +927,6 @@ class _Watch:
         tr = frame.tracker
         frame.note = f"connecting to the run's {len(eps)} endpoints ({', '.join(eps)})."
         self.display.show(frame, self.clock(), force=True)
-        _warm_imports()  # done already if the monitor waited for the run
         settings = secure_settings(auth, role="monitor", namespace=ns, listen=(), connect=tuple(eps))
         token = None
         next_check = next_record = 0.0
@@ -935,6 +938,14 @@ class _Watch:
                                                   history=True) as alive:
             frame.note = (f"connected to the run's {len(eps)} endpoints; waiting for the servo's telemetry "
                           "(it comes once the run has started).")
+            self.display.show(frame, self.clock(), force=True)
+            # subscribed first, then the codec (about a second of imports unless the monitor waited for the run):
+            # the telemetry queues meanwhile, so a monitor started on a running run misses none of it from here
+            _warm_imports()
+            from protocol.codec import DecodeError, decode_telemetry
+
+            if self.duration_s is not None:
+                self.end_at = self.clock() + self.duration_s
             while True:
                 now = self.clock()
                 frame.waited_s = now - self.t0
@@ -969,7 +980,7 @@ class _Watch:
                 why = end_reason(tr.last, frame.silence_s, token, servo_done, frame.duration_s)
                 if why is not None:
                     if tr.last is None:  # it ended before any of its telemetry came
-                        return self.finished(why) if self.run_dir is not None else self.never_live()
+                        return self.finished(why)
                     return self.ended(why, now)
                 if self._leaving():
                     return self.leave("left before the run's end.")
@@ -997,18 +1008,20 @@ class _Watch:
 
     def never_live(self) -> dict:
         self.frame.phase = "timeup"
-        self.frame.note = f"--duration ran out before the run went live ({self.frame.note})"
+        self.frame.note = f"--duration {self.duration_s:g} s ran out before any telemetry came"
         return self._close(_result(self.frame, self.run_dir, "never_live", EXIT_NEVER_LIVE))
 
     def finished(self, why: str) -> dict:
         run_dir = self.run_dir
-        summary = run_dirs.read_json(run_dir / "summary.json")
-        servo = run_dirs.read_json(run_dir / "servo.json")
-        lines = finished_lines(run_dir, why, summary, servo)
+        where = run_dir if run_dir is not None else f"in namespace {self.target.namespace}"
+        summary = run_dirs.read_json(run_dir / "summary.json") if run_dir is not None else None
+        servo = run_dirs.read_json(run_dir / "servo.json") if run_dir is not None else None
+        lines = finished_lines(where, why, summary, servo)
         if isinstance(self.display, QuietDisplay):  # --json: the one object on stdout, the words on stderr
-            sys.stderr.write(finished_message(run_dir, why) + "\n")
+            sys.stderr.write(finished_message(where, why) + "\n")
         self.display.close(lines)
-        res = {"state": "finished", "exit_code": EXIT_FINISHED, "run_dir": str(run_dir), "why": why}
+        res = {"state": "finished", "exit_code": EXIT_FINISHED, "run_dir": str(run_dir) if run_dir else None,
+               "why": why}
         if summary is not None:
             res["summary"] = {k: summary.get(k) for k in ("exit_code", "servo_exit_reason", "duration_s", "ticks",
                                                            "rms_error", "max_error", "max_abs_s", "stalls")}

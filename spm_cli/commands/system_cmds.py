@@ -206,7 +206,7 @@ exit codes:
   0    watched the run live until it ended (or for --duration)
   2    bad input, refused before anything started
   5    the run had already ended (or was abandoned) before it could be watched
-  6    --duration ran out before the run went live
+  6    --duration ran out before any telemetry came
   130  left before the run's end (Ctrl-C, q, SIGTERM)
 """
 
@@ -235,8 +235,8 @@ class Monitor:
                                                           "the run's own, from launch.json); the monitor's role "
                                                           "publishes nothing")
         p.add_argument("--duration", type=_number("--duration", 0, 86400, "s", lo_open=True), default=None,
-                       help="give up after this many seconds, the wait for the run included (default: until the "
-                            "run ends)")
+                       help="stop after watching this many seconds, counted once connected to the run (default: "
+                            "until the run ends)")
         add_json(p)
 
     def run(self, args):

@@ -23,7 +23,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from experiments import run_dirs
-from experiments.monitor import (BAR_CELLS, BAR_PREFIX, EXIT_CODES, EXIT_FINISHED, EXIT_NEVER_LIVE, HEIGHT, STALL_MS,
+from experiments.monitor import (BAR_CELLS, BAR_PREFIX, EXIT_CODES, EXIT_FINISHED, EXIT_LEFT, HEIGHT, STALL_MS,
                                  WIDTH, Frame, PlainDisplay, QuietDisplay, RecordTail, Target, Tracker, end_reason,
                                  final_lines, finished_lines, num, plain_line, s_bar, screen_lines, watch)
 from protocol.messages import Telemetry
@@ -321,17 +321,32 @@ def test_the_default_run_directory_is_the_launchs():
     assert d.parent == run_dirs.RUNS_ROOT and run_dirs.launcher_pid(d) == os.getpid()
 
 
-def test_waiting_for_a_run_that_never_comes_ends_with_its_own_code(tmp_path):
+class LeaveAfter(PlainDisplay):
+    """A display whose user presses q after ``n`` screens."""
+
+    def __init__(self, out, n):
+        super().__init__(out)
+        self.n = n
+
+    def key(self):
+        self.n -= 1
+        return "q" if self.n <= 0 else None
+
+
+def test_waiting_for_a_run_that_has_not_started_is_not_bounded_by_duration(tmp_path):
     out, clock = io.StringIO(), FakeClock()
-    res = watch(Target("next", root=tmp_path / "runs"), 2.0, PlainDisplay(out), clock, clock.sleep)
-    assert res["exit_code"] == EXIT_NEVER_LIVE and res["state"] == "never_live" and 102.0 <= clock.t < 102.5
-    assert "waiting for spm launch to make one" in out.getvalue()
+    res = watch(Target("next", root=tmp_path / "runs"), 2.0, LeaveAfter(out, 100), clock, clock.sleep)
+    # --duration counts once connected: 10 s of waiting (100 screens) and it still waited, until q
+    assert res["exit_code"] == EXIT_LEFT and res["state"] == "left" and clock.t > 109.8
+    text = out.getvalue()
+    assert "waiting for spm launch to make one" in " ".join(text.split()) and "left before the run went live" in text
 
 
 def test_a_run_directory_named_before_it_exists_is_waited_for(tmp_path):
     out, clock = io.StringIO(), FakeClock()
-    res = watch(Target("given", run_dir=tmp_path / "later"), 1.0, QuietDisplay(out), clock, clock.sleep)
-    assert res["exit_code"] == EXIT_NEVER_LIVE and out.getvalue() == ""
+    res = watch(Target("given", run_dir=tmp_path / "later"), 1.0, LeaveAfter(out, 30), clock, clock.sleep)
+    assert res["exit_code"] == EXIT_LEFT
+    assert f"waiting for {tmp_path / 'later'}: no such directory yet" in " ".join(out.getvalue().split())
 
 
 def _dead_pid() -> int:
