@@ -47,7 +47,7 @@ PLAIN_EVERY_S = 1.0  # one plain line per second when the output is not a termin
 POLL_S = 0.02  # the watch loop's sleep between draining the subscribers
 END_SILENCE_S = 0.25  # telemetry silence that ends a run whose last message showed its end (t, or a stop)
 LOST_SILENCE_S = 5.0  # silence that ends the watch when nothing else can tell (no liveliness token ever seen)
-SERVO_JSON_WAIT_S = 0.5  # after the end: how long the servo's own final figures are waited for
+SERVO_JSON_WAIT_S = 1.0  # after the end: how long the servo's own final figures are waited for (~50 ms here)
 END_T_MARGIN_S = 0.05  # telemetry within this of the run's duration shows its last ticks (it comes every 10 ms)
 STALL_MS = 5.0  # a wake-up later than this is a stall (servo_loop.loop.STALL_NS)
 RECORD_EVERY_S = 0.25  # how often the servo's record is read (the rows it flushed since)
@@ -1030,6 +1030,7 @@ class _Watch:
     def ended(self, why: str, seen_s: float) -> dict:
         frame = self.frame
         tr = frame.tracker
+        waited = self.clock()
         if self.run_dir is not None:  # the servo's own figures, written as it ends
             end = self.clock() + SERVO_JSON_WAIT_S
             while frame.final is None:
@@ -1046,6 +1047,7 @@ class _Watch:
                       + ("; loop figures from servo.json" if frame.final else ""))
         res = _result(frame, self.run_dir, "ended", EXIT_WATCHED)
         res["ended"] = {"why": why, "servo_exit_reason": exit_reason, "seen_after_last_telemetry_s": seen_after,
+                        "servo_json_wait_s": self.clock() - waited,
                         "exit_after_last_telemetry_s": self.clock() - tr.last_arrival_s}
         return self._close(res)
 
