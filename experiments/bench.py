@@ -101,11 +101,12 @@ def bench_servo(quick: bool = False) -> dict:
 
 
 def bench_transport(quick: bool = False) -> dict:
-    """Snapshot codec; zenoh one-way latency between two processes on loopback and session start-up, with the
+    """Snapshot codec (``codec_us``: encode + decode of one snapshot; the servo's own calls alone:
+    ``codec_decode_snapshot_us``, ``codec_encode_state_us``); zenoh one-way latency between two processes on loopback and session start-up, with the
     run's authentication and access control (``zenoh_one_way_us``, as a launch runs) and without."""
-    from .bench_rt import codec_us, zenoh_auth_cost
+    from .bench_rt import codec_parts_us, codec_us, zenoh_auth_cost
 
-    return {"codec_us": codec_us(1000 if quick else 5000),
+    return {"codec_us": codec_us(1000 if quick else 5000), **codec_parts_us(1000 if quick else 5000),
             **zenoh_auth_cost(600 if quick else 3000, rounds=1 if quick else 6, opens=2 if quick else 3)}
 
 

@@ -169,6 +169,51 @@ def codec_us(n: int = 5000) -> float:
     return float(np.median(t))
 
 
+def codec_parts_us(n: int = 5000) -> dict:
+    """The servo's own codec calls, each alone (us, median of 5 batches of ``n``).
+
+    ``codec_decode_snapshot_us``: ``decode_snapshot_into`` of one snapshot into a preallocated
+    one, as the servo's gate decodes every received snapshot (all checks: schema, fields,
+    bounds, finiteness, ordered timestamps, SPD ``M``); ``codec_encode_state_us``: the servo's
+    ``ServoStateEncoder`` of one servo state, as it publishes every tick.
+    """
+    from protocol.codec import ServoStateEncoder, decode_snapshot_into, encode
+    from protocol.messages import DynamicsSnapshot, ServoState
+
+    rng = np.random.default_rng(0)
+    snap = DynamicsSnapshot.empty()
+    a = rng.normal(size=(6, 6))
+    snap.M[:] = a @ a.T + 6 * np.eye(6)
+    for arr in (snap.pose, snap.twist, snap.V, snap.G, snap.J):
+        arr[...] = rng.normal(size=arr.shape)
+    snap.run_id, snap.seq, snap.state_seq, snap.fk_iterations, snap.fk_residual_m = 2**63 + 7, 4000, 9990, 2, 1e-12
+    t = time.monotonic_ns()
+    snap.state_sample_time_ns, snap.compute_start_ns, snap.compute_end_ns, snap.publish_time_ns = \
+        t, t + 10_000, t + 2_000_000, t + 2_010_000
+    snap.fk_converged, snap.server_id = True, "dynamics-server"
+    data, out = encode(snap), DynamicsSnapshot.empty()
+    state = ServoState.empty()
+    state.run_id, state.seq, state.sample_time_ns, state.drive_state, state.drive_status = 2**63 + 7, 9999, t, 7, 0x1237
+    state.legs_m[:] = rng.uniform(0.6, 0.9, 6)
+    state.leg_rates_mps[:] = rng.normal(size=6) * 0.1
+    enc = ServoStateEncoder()
+    return {"codec_decode_snapshot_us": _median_us(lambda: decode_snapshot_into(data, out), n),
+            "codec_encode_state_us": _median_us(lambda: enc(state), n)}
+
+
+def _median_us(fn, n: int, warmup: int = 200, repeats: int = 5) -> float:
+    """Median over ``repeats`` batches of the mean time of ``n`` calls of ``fn`` (us)."""
+    for _ in range(warmup):
+        fn()
+    t = []
+    for _ in range(repeats):
+        t0 = time.perf_counter_ns()
+        for _ in range(n):
+            fn()
+        t.append((time.perf_counter_ns() - t0) / n / 1e3)
+    return float(np.median(t))
+
+
 def bare_loop(seconds: float, period_ns: int = 1_000_000) -> np.ndarray:
     """A loop that does nothing, on the servo's clock and deadlines; wake-up latencies (us)."""
     from servo_loop.clock import RealClock

@@ -14,6 +14,14 @@ Encoding converts each field to its wire form and then applies the very same rul
 would reject. ``decode_snapshot_into`` fills a preallocated snapshot without allocating any
 numpy array (the servo's gate uses it for every received snapshot).
 
+The two calls of the servo's every tick have compiled fast paths over the same table
+(``protocol.wire_kernels``): ``decode_snapshot_into`` first offers the payload to a numba
+recogniser of canonical, valid snapshots, and whatever it declines (anything not in the form
+this encoder emits, and every invalid payload) goes through the general decoder, which
+accepts or rejects it exactly as before; ``ServoStateEncoder`` writes the servo state's bytes
+in one compiled call. The tests check that the fast path takes only what the general decoder
+accepts, decoded to the same message, and that the encoder's bytes are ``encode``'s.
+
 Call ``warm_up()`` once at start-up, before any real-time loop: it compiles (or loads from
 numba's cache) the finiteness and SPD checks so the first real decode does not pay for it.
 """
@@ -33,6 +41,8 @@ from numba import njit
 
 from spm_model.errors import SpmError
 from spm_model.linalg import is_symmetric_positive_definite
+
+from . import wire_kernels as _wk
 
 from .messages import (COMMANDS, CONTROLLER_MAX_CHARS, DRIVE_STATE_MAX, DRIVE_STATUS_MAX, DYNAMICS_STATUSES,
                        REASON_MAX_CHARS, REJECTED_KEY_MAX_CHARS, REJECTED_MAX_ENTRIES, SERVER_ID_MAX_CHARS,
@@ -146,6 +156,14 @@ def _as_f8(b: bytes) -> np.ndarray:
 _LOCAL = threading.local()
 
 
+def _fast_work() -> "_FastWork":
+    """This thread's work area of the compiled snapshot decoder."""
+    w = getattr(_LOCAL, "fast", None)
+    if w is None:
+        w = _LOCAL.fast = _FastWork(_SNAPSHOT_FAST.n)
+    return w
+
+
 def _scratch_6x6() -> np.ndarray:
     """This thread's (6, 6) work matrix for the SPD check, allocated once per thread."""
     w = getattr(_LOCAL, "w6", None)
@@ -202,6 +220,96 @@ _ANY_MAX_BYTES = max(MAX_PAYLOAD_BYTES.values())
 _SNAPSHOT_SPEC = _SPECS[DynamicsSnapshot]
 _SNAPSHOT_ARRAY_LAYOUT = tuple((attr, key, shape, np.empty(shape).strides)
                                for attr, key, shape in _SNAPSHOT_SPEC.arrays)
+_ND = np.ndarray
+
+
+class _FastTable:
+    """One schema's rules (its ``_Spec``) as the arrays ``protocol.wire_kernels`` reads: the same table, compiled.
+
+    ``tab`` (int64) has a row per field, then the ``schema`` and ``v`` entries (columns ``R_*``:
+    kind, key, per-kind bound, integer bounds as uint64 bits, a float's lower bound as float64
+    bits), then the snapshot's cross-field row (``P_*``) and its array row; ``keys`` holds the
+    key bytes and the schema name the rows point into.
+    """
+
+    def __init__(self, spec: _Spec, post: tuple[str, ...] = (), spd_rel_tol: float = 0.0):
+        keys = bytearray()
+        rows = []
+
+        def key(k: str) -> tuple[int, int]:
+            kb = k.encode("ascii")
+            keys.extend(kb)
+            return len(keys) - len(kb), len(kb)
+
+        def bits(x: float) -> int:
+            return int(np.array(x, dtype=np.float64).view(np.int64))
+
+        def as_i64(u: int) -> int:  # the uint64 u's bits as an int64
+            return u - 2**64 if u >= 2**63 else u
+
+        for attr, k, kind, a, b in spec.fields:
+            if kind in (_ENUM, _COUNTS):
+                raise ValueError(f"{spec.schema}.{attr}: the compiled decoder takes no enums or count maps")
+            per = a if kind == _STR else (b if kind == _ARR else 0)
+            lo = as_i64(a) if kind == _INT else (bits(-math.inf if a is None else a) if kind == _F64 else 0)
+            hi = as_i64(b) if kind == _INT else 0
+            rows.append([kind, *key(k), per, 0, lo, hi])
+        name_at = len(keys)
+        keys.extend(spec.schema.encode("ascii"))
+        rows.append([_wk.K_SCHEMA, *key("schema"), name_at, len(spec.schema), 0, 0])
+        rows.append([_wk.K_VERSION, *key("v"), spec.version, 0, 0, 0])
+        self.index = {f[0]: i for i, f in enumerate(spec.fields)}
+        cross = [self.index[a] for a in post] + [bits(spd_rel_tol)]
+        arrays = [self.index[attr] for attr, _, _ in spec.arrays]
+        for extra in (cross, arrays):
+            rows.append((extra + [0] * _wk.ROW_WIDTH)[:_wk.ROW_WIDTH])
+        self.tab = np.array(rows, dtype=np.int64)
+        self.keys = np.frombuffer(bytes(keys), dtype=np.uint8).copy()
+        self.n = len(spec.fields) + 2  # the map's entries
+
+
+assert (_INT, _F64, _BOOL, _STR, _ENUM, _ARR, _COUNTS) == (_wk.K_INT, _wk.K_F64, _wk.K_BOOL, _wk.K_STR, _wk.K_ENUM,
+                                                          _wk.K_ARR, _wk.K_COUNTS), "one numbering of field kinds"
+# the cross-field rules of _snapshot_post, for the compiled decoder: the ordered timestamps, then M (SPD)
+_SNAPSHOT_FAST = _FastTable(_SNAPSHOT_SPEC, ("compute_start_ns", "compute_end_ns", "publish_time_ns", "M"),
+                            SPD_REL_TOL)
+# decode_snapshot_into reads the fast decoder's outputs by these positions: they must be the spec's
+assert [a for a, *_ in _SNAPSHOT_SPEC.fields] == [
+    "run_id", "seq", "state_seq", "state_sample_time_ns", "compute_start_ns", "compute_end_ns", "publish_time_ns",
+    "pose", "twist", "fk_iterations", "fk_residual_m", "fk_converged", "M", "V", "G", "J", "server_id"]
+assert [a for a, _, _ in _SNAPSHOT_SPEC.arrays] == ["pose", "twist", "M", "V", "G", "J"]
+_SID_START, _SID_LEN = _SNAPSHOT_FAST.n + 16, 2 * _SNAPSHOT_FAST.n + 16
+_RES_AT = _wk.WORK_FLOATS0 + 10
+
+
+def _state_keys():
+    """The packed keys of the servo state's fields after the run id, for the compiled encoder, and their spans."""
+    spec = _SPECS[ServoState]
+    kinds = [(f[0], f[2], f[3]) for f in spec.fields]
+    assert kinds == [("run_id", _INT, 0), ("seq", _INT, 0), ("sample_time_ns", _INT, 0), ("legs_m", _ARR, (6,)),
+                     ("leg_rates_mps", _ARR, (6,)), ("drive_state", _INT, 0), ("drive_status", _INT, 0)], \
+        "encode_servo_state_fast writes this layout"
+    assert [f[4] for f in spec.fields if f[0] in ("drive_state", "drive_status")] == [DRIVE_STATE_MAX,
+                                                                                       DRIVE_STATUS_MAX]
+    packed, spans = b"", []
+    for f in spec.fields[1:]:
+        kb = msgpack.packb(f[1])
+        spans.append((len(packed), len(kb)))
+        packed += kb
+    return np.frombuffer(packed, dtype=np.uint8).copy(), np.array(spans, dtype=np.int64)
+
+
+_STATE_KEYS, _STATE_KEY_SPANS = _state_keys()
+
+
+class _FastWork:
+    """One thread's outputs and scratch for the compiled decoder (allocated once per thread)."""
+
+    __slots__ = ("ival", "work")
+
+    def __init__(self, n: int):
+        self.ival = np.zeros(3 * n, dtype=np.uint64)
+        self.work = np.zeros(_wk.WORK_FLOATS0 + n)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -345,6 +453,8 @@ def decode(data: bytes, expected_cls: type[_C]) -> _C:
     spec = _SPECS.get(expected_cls)
     if spec is None:
         raise TypeError(f"not a protocol message class: {expected_cls!r}")
+    if spec is _SNAPSHOT_SPEC:
+        return decode_snapshot_into(data, DynamicsSnapshot.empty())
     values = _parse(data, spec)
     for attr, _, shape in spec.arrays:
         a = np.frombuffer(values[attr], _F8LE)
@@ -415,6 +525,39 @@ def decode_snapshot_into(data: bytes, out: DynamicsSnapshot) -> DynamicsSnapshot
     TypeError
         If an array of ``out`` has the wrong type, dtype, shape or layout, or is read-only.
     """
+    if type(data) is bytes and len(data) <= _SNAPSHOT_SPEC.max_bytes and _decode_snapshot_fast(data, out):
+        return out
+    return _decode_snapshot_into_general(data, out)
+
+
+def _decode_snapshot_fast(data: bytes, out: DynamicsSnapshot) -> bool:
+    """The compiled decoder (``protocol.wire_kernels``): True if it took ``data`` (then ``out`` holds it).
+
+    False leaves ``out`` untouched and the decision to the general decoder: the payload is not
+    in canonical form, breaks a rule, or ``out``'s arrays are not what the kernel takes.
+    """
+    pose, twist, M, V, G, J = out.pose, out.twist, out.M, out.V, out.G, out.J
+    if type(pose) is _ND and type(twist) is _ND and type(M) is _ND and type(V) is _ND and type(G) is _ND \
+            and type(J) is _ND:
+        f = _SNAPSHOT_FAST
+        w = _fast_work()
+        try:
+            code = _wk.decode_snapshot_fast(data, f.tab, f.keys, w.ival, w.work, pose, twist, M, V, G, J)
+        except TypeError:  # a read-only or non-contiguous target, or not float64: the general path says so
+            code = _wk.DECLINED
+        if code == 0:
+            iv = w.ival.tolist()
+            out.run_id, out.seq, out.state_seq, out.state_sample_time_ns = iv[0], iv[1], iv[2], iv[3]
+            out.compute_start_ns, out.compute_end_ns, out.publish_time_ns = iv[4], iv[5], iv[6]
+            out.fk_iterations, out.fk_residual_m, out.fk_converged = iv[9], w.work.item(_RES_AT), iv[11] == 1
+            s0 = iv[_SID_START]
+            out.server_id = data[s0:s0 + iv[_SID_LEN]].decode("ascii")
+            return True
+    return False
+
+
+def _decode_snapshot_into_general(data, out: DynamicsSnapshot) -> DynamicsSnapshot:
+    """``decode_snapshot_into`` by the general decoder (msgpack, then ``_check_wire``): every payload, every error."""
     spec = _SNAPSHOT_SPEC
     values = _parse(data, spec)
     targets = []
@@ -535,47 +678,63 @@ def encode(msg) -> bytes:
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) the kernels the decoders use; call before a real-time loop."""
+    """Compile (or load from numba's cache) the kernels the decoders and encoders use; call before a real-time loop.
+
+    Both ways of each are run: the compiled fast path and, through payloads it leaves to it,
+    the general decoder and encoder.
+    """
     snap = DynamicsSnapshot.empty()
     data = encode(snap)
     decode_snapshot(data)
     decode_snapshot_into(data, DynamicsSnapshot.empty())
+    _parse(data, _SNAPSHOT_SPEC)  # the general decoder, whatever the fast path decided
+    ServoStateEncoder()(ServoState.empty())
 
 
 class ServoStateEncoder:
-    """The servo's per-tick encoder of its own ``ServoState``: the bytes of ``encode``, about 3x faster.
+    """The servo's per-tick encoder of its own ``ServoState``: the bytes of ``encode``, in one compiled call.
 
-    The servo's state comes from integer encoder counts and a finite filter, so the general
-    encoder's type dispatch is skipped; shapes, dtypes and finiteness are still checked (one
-    ``isfinite`` over both arrays), and a state that fails them goes through ``encode`` to get
-    its ``EncodeError``. ``tests/unit/test_protocol_codec.py`` checks byte equality with ``encode``.
+    The fields after the header are written by ``protocol.wire_kernels.encode_servo_state_fast``
+    into a preallocated buffer, with the keys and bounds of the one rule table; the header
+    (map, schema, version, run id) is packed once per run id. A state the fast path cannot
+    take as it is (numpy integers, other array types, an integer above 2**63 - 1, a non-finite
+    value, a big-endian host) goes through ``encode``, which converts it or raises its
+    ``EncodeError``. ``tests/unit/test_protocol_codec.py`` checks byte equality with ``encode``.
     """
 
-    __slots__ = ("_packer", "_d", "_spec")
+    __slots__ = ("_buf", "_mv", "_run", "_start")
 
     def __init__(self):
-        self._packer = msgpack.Packer(use_bin_type=True)
-        self._spec = _SPECS[ServoState]
-        self._d = {"schema": ServoState.SCHEMA, "v": ServoState.VERSION, "run": 0, "seq": 0, "t": 0, "l": b"",
-                   "ld": b"", "ds": 0, "dw": 0}
+        self._buf = np.zeros(_SPECS[ServoState].max_bytes, dtype=np.uint8)
+        self._mv = memoryview(self._buf)
+        self._run = None  # the run id whose header is in the buffer
+        self._start = 0  # where the fields after the run id begin
+
+    def _header(self, run_id: int) -> None:
+        spec = _SPECS[ServoState]
+        p = msgpack.Packer(use_bin_type=True)
+        head = (p.pack_map_header(len(spec.keys)) + p.pack("schema") + p.pack(spec.schema) + p.pack("v")
+                + p.pack(spec.version) + p.pack("run") + p.pack(run_id))
+        self._buf[:len(head)] = np.frombuffer(head, np.uint8)
+        self._start = len(head)
+        self._run = run_id
 
     def __call__(self, s: ServoState) -> bytes:
-        legs, rates = s.legs_m, s.leg_rates_mps
-        if not (type(legs) is np.ndarray and type(rates) is np.ndarray and legs.dtype == _F8LE
-                and rates.dtype == _F8LE and legs.shape == (6,) and rates.shape == (6,)
-                and type(s.run_id) is int and type(s.seq) is int and type(s.sample_time_ns) is int
-                and type(s.drive_state) is int and type(s.drive_status) is int
-                and math.isfinite(float(legs.sum() + rates.sum()))):
-            return encode(s)
-        d = self._d
-        d["run"] = s.run_id
-        d["seq"] = s.seq
-        d["t"] = s.sample_time_ns
-        d["l"] = legs.tobytes()
-        d["ld"] = rates.tobytes()
-        d["ds"] = s.drive_state
-        d["dw"] = s.drive_status
-        if not (0 <= s.run_id <= _U64_MAX and 0 <= s.seq <= _U64_MAX and 0 <= s.drive_state <= DRIVE_STATE_MAX
-                and 0 <= s.drive_status <= DRIVE_STATUS_MAX and s.sample_time_ns >= 0):
-            return encode(s)
-        return self._packer.pack(d)
+        run, seq, t, ds, dw = s.run_id, s.seq, s.sample_time_ns, s.drive_state, s.drive_status
+        if _LITTLE and type(run) is int and type(seq) is int and type(t) is int and type(ds) is int \
+                and type(dw) is int and 0 <= seq <= _I64_MAX and 0 <= t <= _I64_MAX \
+                and 0 <= ds <= DRIVE_STATE_MAX and 0 <= dw <= DRIVE_STATUS_MAX:
+            if run != self._run:
+                if not 0 <= run <= _U64_MAX:
+                    return encode(s)
+                self._header(run)
+            legs, rates = s.legs_m, s.leg_rates_mps
+            if type(legs) is _ND and type(rates) is _ND:
+                try:
+                    n = _wk.encode_servo_state_fast(self._buf, self._start, _STATE_KEYS, _STATE_KEY_SPANS, seq, t,
+                                                    legs, rates, ds, dw)
+                except TypeError:  # not float64, or not contiguous: encode converts it
+                    n = -1
+                if n > 0:
+                    return self._mv[:n].tobytes()
+        return encode(s)

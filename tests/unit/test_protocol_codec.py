@@ -523,3 +523,175 @@ def test_fuzz_telemetry_round_trip(status, ctl, sup, rej, t_s, per):
 def test_fuzz_control_round_trip(cmd, reason, run, t):
     msg = RunControl(run, cmd, t, reason)
     assert_same(msg, decode_control(encode(msg)))
+
+
+# --------------------------------------------------------------------------------------------- the compiled fast paths
+# decode_snapshot_into tries protocol.wire_kernels' recogniser first and falls back to the general decoder; the
+# recogniser may decline anything, but what it takes must be exactly what the general decoder makes of it.
+
+from protocol import codec as _codec  # noqa: E402
+from protocol.codec import ServoStateEncoder  # noqa: E402
+
+
+def both_paths(data):
+    """(whether the fast path took ``data``, the general decoder's snapshot or DecodeError reason)."""
+    fast = DynamicsSnapshot.empty()
+    untouched = encode(fast)
+    took = type(data) is bytes and _codec._decode_snapshot_fast(data, fast)
+    try:
+        general = _codec._decode_snapshot_into_general(data, DynamicsSnapshot.empty())
+    except DecodeError as e:
+        general = e.reason
+    if took:
+        assert isinstance(general, DynamicsSnapshot), f"the fast path took what the general decoder rejects: {general}"
+        assert_same(general, fast)
+    else:
+        assert encode(fast) == untouched, "the fast path declined but changed its target"
+    return took, general
+
+
+def pack_entries(entries, header=None) -> bytes:
+    """A msgpack map from ``(key, packed value bytes)`` pairs, with an optional explicit map header."""
+    out = header if header is not None else msgpack.Packer().pack_map_header(len(entries))
+    return out + b"".join(msgpack.packb(k) + v for k, v in entries)
+
+
+def canonical_entries(msg):
+    return [(k, msgpack.packb(v, use_bin_type=True)) for k, v in raw(msg).items()]
+
+
+@given(seed=st.integers(0, 2**32 - 1), sid=st.text(alphabet=st.characters(max_codepoint=127), max_size=64),
+       conv=st.booleans(), it=st.integers(0, 2**31 - 1), res=st.floats(0.0, 1e3), scale=st.floats(1e-3, 1e4),
+       run=st.integers(0, U64), seq=st.integers(0, U64), t=st.integers(0, I64 - 10**6))
+def test_fast_path_takes_every_encoded_snapshot_with_an_ascii_server_id(seed, sid, conv, it, res, scale, run, seq, t):
+    msg = sample(DynamicsSnapshot, seed)
+    msg.M = spd_matrix(np.random.default_rng(seed), scale)
+    msg.server_id, msg.fk_converged, msg.fk_iterations, msg.fk_residual_m = sid, conv, it, res
+    msg.run_id, msg.seq, msg.state_sample_time_ns = run, seq, t
+    msg.compute_start_ns, msg.compute_end_ns, msg.publish_time_ns = t, t + 5, t + 10**6
+    took, general = both_paths(encode(msg))
+    assert took
+    assert_same(msg, general)
+
+
+@given(pos=st.integers(0, 10_000), byte=st.integers(0, 255), seed=st.integers(0, 50))
+def test_fuzz_fast_path_byte_flip(pos, byte, seed):
+    data = bytearray(encode(sample(DynamicsSnapshot, seed)))
+    data[pos % len(data)] = byte
+    both_paths(bytes(data))
+
+
+@given(seed=st.integers(0, 2**16), cut=st.floats(0.0, 1.0, exclude_max=True), tail=st.binary(max_size=4))
+def test_fuzz_fast_path_truncated_or_extended(seed, cut, tail):
+    data = encode(sample(DynamicsSnapshot, seed))
+    took, _ = both_paths(data[: int(cut * len(data))])
+    assert not took
+    if tail:
+        assert both_paths(data + tail) == (False, "malformed")
+
+
+@given(idx=st.integers(0, 100), value=JUNK, seed=st.integers(0, 50))
+def test_fuzz_fast_path_wrong_values(idx, value, seed):
+    d = raw(sample(DynamicsSnapshot, seed))
+    key = list(d)[idx % len(d)]
+    d[key] = value
+    both_paths(pack(d))
+
+
+@given(seed=st.integers(0, 2**16), which=st.sampled_from(["cs>ce", "ce>pt", "asym", "indef", "nan", "sid", "it"]))
+def test_fuzz_fast_path_cross_field_and_bound_rules(seed, which):
+    d = raw(sample(DynamicsSnapshot, seed))
+    if which == "cs>ce":
+        d["cs"] = d["ce"] + 1
+    elif which == "ce>pt":
+        d["ce"] = d["pt"] + 1
+    elif which in ("asym", "indef"):
+        M = np.frombuffer(d["M"]).reshape(6, 6).copy()
+        if which == "asym":
+            M[0, 1] += 1e-6 * np.abs(M).max()
+        else:
+            M[3, 3] = -1.0
+        d["M"] = M.tobytes()
+    elif which == "nan":
+        a = np.frombuffer(d["J"]).copy()
+        a[seed % 36] = np.nan
+        d["J"] = a.tobytes()
+    elif which == "sid":
+        d["sid"] = "x" * 65
+    else:
+        d["it"] = 2**31
+    assert both_paths(pack(d)) == (False, "bad_value" if which in ("cs>ce", "ce>pt", "sid", "it")
+                                   else ("non_finite" if which == "nan" else "not_spd"))
+
+
+def test_fast_path_declines_valid_non_canonical_payloads_and_the_general_decoder_takes_them():
+    msg = sample(DynamicsSnapshot, 5)
+    entries = canonical_entries(msg)
+    variants = {
+        "float32 residual": [(k, b"\xca" + np.array(1.5, ">f4").tobytes()) if k == "res" else (k, v)
+                             for k, v in entries],
+        "int64 format": [(k, b"\xd3" + np.array(msg.seq, ">i8").tobytes()) if k == "seq" else (k, v)
+                         for k, v in entries],
+        "non-ASCII server id": [(k, msgpack.packb("dyn-é")) if k == "sid" else (k, v) for k, v in entries],
+    }
+    for name, ent in variants.items():
+        took, general = both_paths(pack_entries(ent))
+        assert not took and isinstance(general, DynamicsSnapshot), name
+    # non-canonical but recognised: another key order, a map32 header, a wider integer than needed
+    shuffled = entries[::-1]
+    wide = [(k, b"\xcf" + np.array(msg.seq, ">u8").tobytes()) if k == "seq" else (k, v) for k, v in entries]
+    for ent, header in ((shuffled, None), (entries, b"\xdf" + np.array(len(entries), ">u4").tobytes()), (wide, None)):
+        took, general = both_paths(pack_entries(ent, header))
+        assert took
+        assert_same(msg, general)
+
+
+def test_fast_path_declines_duplicate_and_unknown_keys():
+    entries = canonical_entries(sample(DynamicsSnapshot, 2))
+    dup = entries[:-1] + [entries[2]]  # as many entries as the schema's, one key twice
+    assert both_paths(pack_entries(dup))[0] is False
+    unknown = entries[:-1] + [("zz", msgpack.packb(1))]
+    assert both_paths(pack_entries(unknown)) == (False, "unknown_field")
+
+
+def test_decode_snapshot_into_targets_the_fast_path_cannot_take_get_the_general_errors():
+    data = encode(sample(DynamicsSnapshot))
+    for attr, bad in (("M", np.asfortranarray(np.eye(6) + np.ones((6, 6)))), ("pose", np.zeros(12)[::2]),
+                      ("V", np.zeros(6, dtype=np.float32)), ("G", np.zeros(5))):
+        out = DynamicsSnapshot.empty()
+        setattr(out, attr, bad)
+        with pytest.raises(TypeError, match=f"out.{attr}"):
+            decode_snapshot_into(data, out)
+
+
+@given(run=st.integers(0, U64), seq=st.integers(0, U64), t=st.integers(0, I64), legs=finite_arrays((6,)),
+       rates=finite_arrays((6,)), ds=st.integers(0, 255), dw=st.integers(0, 2**32 - 1))
+def test_fuzz_servo_state_encoder_gives_the_general_encoders_bytes(run, seq, t, legs, rates, ds, dw):
+    enc = ServoStateEncoder()
+    msg = ServoState(run, seq, t, legs, rates, ds, dw)
+    assert enc(msg) == encode(msg)
+    msg.seq, msg.run_id = seq // 3, run // 7  # a second state, and another run id, through the same encoder
+    assert enc(msg) == encode(msg)
+
+
+def test_servo_state_encoder_falls_back_for_what_it_cannot_take():
+    enc = ServoStateEncoder()
+    base = sample(ServoState)
+    cases = {"numpy int": dict(seq=np.int64(5)), "float32 legs": dict(legs_m=base.legs_m.astype(np.float32)),
+             "strided rates": dict(leg_rates_mps=np.arange(12.0)[::2]), "list legs": dict(legs_m=list(base.legs_m))}
+    for name, change in cases.items():
+        msg = sample(ServoState)
+        for k, v in change.items():
+            setattr(msg, k, v)
+        assert enc(msg) == encode(msg), name
+    ro = sample(ServoState)
+    ro.legs_m.flags.writeable = False
+    assert enc(ro) == encode(ro)
+    for bad, reason in ((dict(legs_m=np.full(6, np.inf)), "non_finite"), (dict(drive_state=256), "bad_value"),
+                        (dict(seq=-1), "bad_value"), (dict(leg_rates_mps=np.zeros(5)), "wrong_shape")):
+        msg = sample(ServoState)
+        for k, v in bad.items():
+            setattr(msg, k, v)
+        with pytest.raises(EncodeError) as ei:
+            enc(msg)
+        assert ei.value.reason == reason
