@@ -56,6 +56,8 @@ class SimulatedLink(DynamicsLink):
         self._hist: dict = {}  # recent states by tick (trace replay)
         self._free: list = []  # recycled snapshot objects
         self._last = None  # the snapshot delivered at the previous poll
+        self._bufs = ((np.zeros(6), np.zeros(6)), (np.zeros(6), np.zeros(6)))  # this tick's state, the last's
+        self._flip = 0
 
     @property
     def counts(self) -> dict:
@@ -81,9 +83,24 @@ class SimulatedLink(DynamicsLink):
         heapq.heappush(self._pending, (deliver_ns, self.seq, snap))
         self.seq += 1
 
+    def _take(self, state) -> tuple:
+        """This tick's state as ``(seq, sample_ns, legs, rates)``, its arrays copied into the older of two buffers.
+
+        The newest two states are all a timing model but ``trace`` looks back to (``pc`` starts a
+        cycle from the previous tick's state), so two buffers, used in turn, hold them; a trace
+        replay keeps many, and copies each.
+        """
+        if self.model.kind == "trace":
+            return state.seq, state.sample_time_ns, state.legs_m.copy(), state.leg_rates_mps.copy()
+        self._flip ^= 1
+        legs, rates = self._bufs[self._flip]
+        legs[:] = state.legs_m
+        rates[:] = state.leg_rates_mps
+        return state.seq, state.sample_time_ns, legs, rates
+
     def poll(self, now_ns: int, state):
         m = self.model
-        cur = (state.seq, state.sample_time_ns, state.legs_m.copy(), state.leg_rates_mps.copy())
+        cur = self._take(state)
         kind = m.kind
         if kind == "none":
             self._compute(cur, now_ns, now_ns)

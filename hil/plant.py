@@ -287,8 +287,32 @@ def plant_advance_two(model, state, t0_s, dt1_s, mode1, u1, dt2_s, mode2, u2, ma
     return flags
 
 
+# The plant's own arrays live in one buffer (``Plant._buf``), so that the per-tick call hands the kernel
+# one array instead of eight: numba unboxes every argument of every call (~0.1 us each here).
+_B, PLANT_BUF = L.work_offsets(("state", 12), ("u_app", 6), ("qs", 6), ("v_ref", 6), ("qs_int", 6), ("dist", 9),
+                               ("work", PLANT_WORK), ("rk", dyn.RK_WORK_SIZE))
+_B_STATE, _B_UAPP, _B_QS, _B_VREF, _B_QSINT, _B_DIST = _B["state"], _B["u_app"], _B["qs"], _B["v_ref"], \
+    _B["qs_int"], _B["dist"]
+_B_WORK, _B_RK = _B["work"], _B["rk"]
+
+
+@njit(cache=True, nogil=True)
+def plant_advance_two_packed(model, buf, t0_s, dt1_s, mode1, u1, dt2_s, mode2, u2, max_sub_s, amp_tau_s, sines,
+                             table_t, table_v, hard_min, hard_max, piv, lengths_out):
+    """``plant_advance_two`` with the plant's arrays taken from its one buffer (``PLANT_BUF`` float64)."""
+    return plant_advance_two(model, buf[_B_STATE:_B_STATE + 12], t0_s, dt1_s, mode1, u1, dt2_s, mode2, u2, max_sub_s,
+                             buf[_B_UAPP:_B_UAPP + 6], amp_tau_s, sines, table_t, table_v, buf[_B_QS:_B_QS + 6],
+                             buf[_B_VREF:_B_VREF + 6], buf[_B_QSINT:_B_QSINT + 6], hard_min, hard_max,
+                             buf[_B_WORK:_B_WORK + PLANT_WORK], buf[_B_RK:_B_RK + dyn.RK_WORK_SIZE], piv,
+                             buf[_B_DIST:_B_DIST + 9], lengths_out)
+
+
 class Plant:
-    """The true platform, with its state, its clock and its disturbance (virtual or real time)."""
+    """The true platform, with its state, its clock and its disturbance (virtual or real time).
+
+    ``state``, ``u_app``, ``qs``, ``v_ref``, ``qs_int``, ``dist`` and the work areas are views into
+    one buffer (``_buf``); assign into them (``plant.state[:] = ...``), never rebind them.
+    """
 
     def __init__(self, nominal: PlatformParams | None = None, config: PlantConfig | None = None,
                  disturbance: Disturbance | None = None):
@@ -300,18 +324,23 @@ class Plant:
         self.hard_min = g.stroke_min_m - g.end_stop_travel_m
         self.hard_max = g.stroke_max_m + g.end_stop_travel_m
         self.disturbance = disturbance if disturbance is not None else no_disturbance()
-        self.state = np.concatenate([g.home_pose(), np.zeros(6)])
+        self._buf = buf = np.zeros(PLANT_BUF)
+        self.state = buf[_B_STATE:_B_STATE + 12]
+        self.state[:] = np.concatenate([g.home_pose(), np.zeros(6)])
         self.t_s = 0.0
-        self.u_app = np.zeros(6)
-        self.v_ref = np.zeros(6)
-        self.qs = np.array([self.config.quick_stop_decel_mps2, self.config.quick_stop_gain_nspm,
-                            self.config.quick_stop_integral_npm, self.config.quick_stop_timeout_s, 0.0, 0.0])
-        self.qs_int = np.zeros(6)
-        self.dist = np.zeros(9)
-        self._work = np.zeros(PLANT_WORK)
-        self._rk = np.zeros(dyn.RK_WORK_SIZE)
+        self.u_app = buf[_B_UAPP:_B_UAPP + 6]
+        self.v_ref = buf[_B_VREF:_B_VREF + 6]
+        self.qs = buf[_B_QS:_B_QS + 6]
+        self.qs[:] = [self.config.quick_stop_decel_mps2, self.config.quick_stop_gain_nspm,
+                      self.config.quick_stop_integral_npm, self.config.quick_stop_timeout_s, 0.0, 0.0]
+        self.qs_int = buf[_B_QSINT:_B_QSINT + 6]
+        self.dist = buf[_B_DIST:_B_DIST + 9]
+        self._work = buf[_B_WORK:_B_WORK + PLANT_WORK]
+        self._rk = buf[_B_RK:_B_RK + dyn.RK_WORK_SIZE]
         self._piv = np.zeros(6, dtype=np.int64)
         self._kw = kin.KinematicsWork()
+        self._max_sub_s = float(self.config.max_substep_s)
+        self._amp_tau_s = float(self.config.amplifier_tau_s)
         self.flags = 0
 
     def advance(self, dt_s: float, mode: int, u_cmd: np.ndarray) -> int:
@@ -329,10 +358,9 @@ class Plant:
                     lengths_out: np.ndarray) -> int:
         """``advance`` over two segments with their own commands, then the true leg lengths into ``lengths_out``."""
         d = self.disturbance
-        f = plant_advance_two(self.vector, self.state, self.t_s, dt1_s, mode1, u1, dt2_s, mode2, u2,
-                              self.config.max_substep_s, self.u_app, self.config.amplifier_tau_s, d.sines, d.table_t,
-                              d.table_v, self.qs, self.v_ref, self.qs_int, self.hard_min, self.hard_max, self._work,
-                              self._rk, self._piv, self.dist, lengths_out)
+        f = plant_advance_two_packed(self.vector, self._buf, self.t_s, dt1_s, mode1, u1, dt2_s, mode2, u2,
+                                     self._max_sub_s, self._amp_tau_s, d.sines, d.table_t, d.table_v, self.hard_min,
+                                     self.hard_max, self._piv, lengths_out)
         self.t_s += max(dt1_s, 0.0) + max(dt2_s, 0.0)
         self.flags |= f
         return f

@@ -32,6 +32,7 @@ _NOT_ENABLED = int(Status.NOT_ENABLED)
 _NON_FINITE = int(Status.NON_FINITE)
 _STALE = int(Status.STALE_SAMPLE)
 _BAD = int(Status.BAD_COMMAND)
+_F8 = np.dtype(np.float64)
 
 
 @njit(cache=True, nogil=True)
@@ -67,6 +68,26 @@ def clip_and_quantize(force, peak, step, out):
     return limited
 
 
+@njit(cache=True, nogil=True)
+def latch_command(force, peak, step, u_next, u, at_once):
+    """``clip_and_quantize`` into ``u_next``, and into ``u`` too when ``at_once`` (the write acts immediately)."""
+    r = clip_and_quantize(force, peak, step, u_next)
+    if r >= 0 and at_once:
+        for j in range(6):
+            u[j] = u_next[j]
+    return r
+
+
+@njit(cache=True, nogil=True)
+def copy_truth(pose_out, legs_out, dist_out, pose, legs, dist):
+    """The plant's truth into the record's blocks in one call."""
+    for j in range(6):
+        pose_out[j] = pose[j]
+        legs_out[j] = legs[j]
+    for j in range(9):
+        dist_out[j] = dist[j]
+
+
 class SimulatedTruth(PlantTruth):
     """The simulated plant's true pose, leg lengths and disturbance at the drive's last read."""
 
@@ -75,9 +96,13 @@ class SimulatedTruth(PlantTruth):
         self._lengths = drive.true_lengths
 
     def fill(self, pose_out: np.ndarray, legs_out: np.ndarray, disturbance_out: np.ndarray) -> bool:
-        pose_out[:] = self._plant.pose
-        legs_out[:] = self._lengths
-        disturbance_out[:] = self._plant.dist
+        plant = self._plant
+        if pose_out.shape == (6,) and legs_out.shape == (6,) and disturbance_out.shape == (9,):
+            copy_truth(pose_out, legs_out, disturbance_out, plant.state, self._lengths, plant.dist)
+        else:  # numpy's assignment and its errors
+            pose_out[:] = plant.pose
+            legs_out[:] = self._lengths
+            disturbance_out[:] = plant.dist
         return True
 
 
@@ -131,6 +156,8 @@ class SimulatedDrive(Drive):
             self._t_ns = now_ns
             self.plant.legs(self._lengths)
             return
+        if self._t_switch is None and now_ns <= self._t_ns:
+            return  # nothing to integrate (a read right after prepare): the state and its leg lengths stand
         dt1 = 0.0
         mode1 = self._mode
         if self._t_switch is not None:  # a command latched since the last advance
@@ -218,15 +245,15 @@ class SimulatedDrive(Drive):
         st = self._sm.status_bits()
         if self._sm.state != DriveState.OPERATION_ENABLED:
             return st | _NOT_ENABLED
-        if not isinstance(force_n, np.ndarray) or force_n.shape != (6,) or force_n.dtype != np.float64:
+        if not isinstance(force_n, np.ndarray) or force_n.shape != (6,) or force_n.dtype != _F8:
             return st | _BAD
-        r = clip_and_quantize(force_n, self.peak_force_n, self.dac_step_n, self._u_next)
+        later = self._t_ns is not None and now_ns > self._t_ns
+        r = latch_command(force_n, self.peak_force_n, self.dac_step_n, self._u_next, self._u, not later)
         if r < 0:
             return st | _NON_FINITE
-        if self._t_ns is not None and now_ns > self._t_ns:
+        if later:
             self._t_switch = now_ns  # the old command (and brake state) act until now
-        else:
-            self._u[:] = self._u_next
+        else:  # the command acts now (latch_command copied it into _u)
             self._t_switch = None
             self._mode = TORQUE  # the first command after enabling releases the brakes
         self._t_last_write = now_ns  # the watchdog's reference

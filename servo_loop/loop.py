@@ -272,6 +272,9 @@ class ServoLoop:
         self.stop_snapshot: dict | None = None  # the dynamics in use at a supervisor stop (seq, server id, age)
         self.k = 0
         self.prepare_ns = -1  # time ``drive.prepare`` took before the coming wake-up (-1: not called)
+        # the tick's CPU time per stage (the record's *_cpu_us), measured on real time only: each reading of
+        # the thread's CPU clock is a system call (~0.5 us here), and in virtual time wall time means nothing
+        self._cpu_clock = time.thread_time_ns if clock.realtime else None
 
     # ---------------------------------------------------------------- observers and stopping
     def observe(self, fn: Observer, every: int = 1) -> None:
@@ -406,6 +409,9 @@ class ServoLoop:
         if self.before_tick is not None:
             self.before_tick(self, k, wake)
         pc = time.perf_counter_ns
+        cpu = self._cpu_clock
+        if cpu is not None:
+            u0 = cpu()
         c0 = pc()
         # ---- read
         drive = self.drive
@@ -415,12 +421,10 @@ class ServoLoop:
         dts = 0.0 if prev_sample is None else (sample.sample_time_ns - prev_sample) * 1e-9
         self._prev_sample = sample.sample_time_ns
         self.vel_dt_s = dts
-        rates = self.vel.update(sample.counts, dts)
         state = self.state
+        rates = self.vel.update_into(sample.counts, dts, sample.position_m, state.legs_m, state.leg_rates_mps)
         state.seq = k
         state.sample_time_ns = sample.sample_time_ns
-        state.legs_m[:] = sample.position_m
-        state.leg_rates_mps[:] = rates
         state.drive_state = int(drive.state)
         state.drive_status = int(st_read)
         c1 = pc()
@@ -436,6 +440,8 @@ class ServoLoop:
         elif active.status != FALLBACK and link.server_lost:
             self._fallback()  # the server's liveliness token went away: do not wait for the age
         c2 = pc()
+        if cpu is not None:
+            u2 = cpu()
         # ---- update
         t_s = (wake - self.t0_ns) * 1e-9
         prev = self._prev_wake
@@ -445,17 +451,18 @@ class ServoLoop:
             self._rearm_step(t_s, wake)
         t_des = t_s - self.t_offset_s
         traj = self.trajectory
-        desired_at(t_des, traj.period_s, traj.l, traj.ld, traj.ldd, self.l_d, self.ld_d, self.ldd_d)
+        l_d, ld_d, ldd_d = self.l_d, self.ld_d, self.ldd_d
+        desired_at(t_des, traj.period_s, traj.l, traj.ld, traj.ldd, l_d, ld_d, ldd_d)
         ctl = self.controller
         terms = self.compensator.apply(active.data, sample.position_m, rates) \
             if self.compensator is not None and active.status != NONE else active.data
-        u = ctl.update(t_s, dt, sample.position_m, rates, self.l_d, self.ld_d, self.ldd_d, terms.M, terms.V, terms.G)
+        u = ctl.update(t_s, dt, sample.position_m, rates, l_d, ld_d, ldd_d, terms.M, terms.V, terms.G)
         sup = self.supervisor
         if sup is not None:
             if sup.verdict.stop:
                 self._after_stop(t_s)
             else:
-                v = sup.check(t_s, sample.counts, sample.position_m, rates, self.l_d, self.ld_d, u, self.vel_dt_s,
+                v = sup.check(t_s, sample.counts, sample.position_m, rates, l_d, ld_d, u, dts,
                               drive.state, drive.fault_code, self.last_write_status,
                               (sample.sample_time_ns - active.state_sample_time_ns) * 1e-6, self.stats.deadline_misses,
                               drive.metres_per_count, active.data.G)
@@ -467,17 +474,21 @@ class ServoLoop:
                     drive.write(v.hold_force_n, wake)
                     drive.quick_stop(wake)
         c3 = pc()
+        if cpu is not None:
+            u3 = cpu()
         # ---- write
         now = self.clock.write_time_ns(k, wake)
         st_write = drive.write(u, now)
         self.last_write_status = st_write
+        stats = self.stats
         if st_write & _LIMITED:
-            self.stats.limited_ticks += 1
+            stats.limited_ticks += 1
         c4 = pc()
         link.publish(state, now)
         c5 = pc()
+        if cpu is not None:
+            u5 = cpu()
         # ---- account and record (off the critical path: after the write and the publish)
-        stats = self.stats
         stats.ticks += 1
         if self.hist is not None:
             self.hist.add(dt * 1e6, late * 1e-3)
@@ -485,34 +496,21 @@ class ServoLoop:
             stats.stalls += 1
             stats.longest_stall_ms = max(stats.longest_stall_ms, late * 1e-6)
         row = self.row
-        row[0] = t_s
-        row[1] = k
-        row[2] = late * 1e-3
-        row[3] = dt * 1e6
-        row[4] = (c1 - c0) * 1e-3
-        row[5] = (c2 - c1) * 1e-3
-        row[6] = (c3 - c2) * 1e-3
-        row[7] = (c4 - c3) * 1e-3
-        row[8] = (c5 - c4) * 1e-3
-        row[9] = (c5 - c0) * 1e-3
+        row[0:10] = (t_s, k, late * 1e-3, dt * 1e6, (c1 - c0) * 1e-3, (c2 - c1) * 1e-3, (c3 - c2) * 1e-3,
+                     (c4 - c3) * 1e-3, (c5 - c4) * 1e-3, (c5 - c0) * 1e-3)
         i = min(int(round(t_des / traj.period_s)), traj.n - 1)
         d = active.data
-        pack_row(row, _LEGS0, sample.position_m, rates, self.l_d, self.ld_d, ctl.s, u, ctl.phi_hat, _POSE_DES0,
+        pack_row(row, _LEGS0, sample.position_m, rates, l_d, ld_d, ctl.s, u, ctl.phi_hat, _POSE_DES0,
                  traj.pose[i], _W_HAT0, d.J, d.M, ctl.kind == ENHANCED)
-        row[_SNAP_SEQ] = active.seq
-        row[_SNAP_STATE_SEQ] = active.state_seq
-        row[_STALE] = (sample.sample_time_ns - active.state_sample_time_ns) * 1e-6
-        row[_DYN_STATUS] = active.status
-        row[_DRIVE_STATE] = state.drive_state
-        row[_DRIVE_STATUS] = int(st_read)
-        row[_WRITE_STATUS] = int(st_write)
-        row[_MISSED] = stats.deadline_misses
-        row[_SUPERVISOR] = 0 if sup is None else sup.verdict.reason
-        row[_SNAP_NEW] = 1.0 if new else 0.0
-        row[_SNAP_TRANSPORT] = active.transport_ns * 1e-3 if new else np.nan
-        row[_SNAP_COMPUTE] = active.compute_ns * 1e-3 if new else np.nan
-        row[_WAKE_NS] = wake
-        row[_PREPARE] = self.prepare_ns * 1e-3 if self.prepare_ns >= 0 else np.nan
+        pns = self.prepare_ns
+        row[_SNAP_SEQ:_TAIL_END] = (
+            active.seq, active.state_seq, (sample.sample_time_ns - active.state_sample_time_ns) * 1e-6, active.status,
+            state.drive_state, int(st_read), int(st_write), stats.deadline_misses,
+            0 if sup is None else sup.verdict.reason, 1.0 if new else 0.0,
+            active.transport_ns * 1e-3 if new else _NAN, active.compute_ns * 1e-3 if new else _NAN, wake,
+            pns * 1e-3 if pns >= 0 else _NAN)
+        if cpu is not None:
+            row[_CPU0:_CPU0 + 3] = ((u2 - u0) * 1e-3, (u3 - u2) * 1e-3, (u5 - u0) * 1e-3)
         if self.truth is not None:
             self.truth.fill(self._truth_pose, self._truth_legs, self._truth_dist)
         self.record.append(row, wake)
@@ -595,5 +593,13 @@ _SNAP_TRANSPORT = INDEX["snap_transport_us"]
 _SNAP_COMPUTE = INDEX["snap_compute_us"]
 _WAKE_NS = INDEX["wake_ns"]
 _PREPARE = INDEX["prepare_us"]
+_TAIL_END = _PREPARE + 1
+assert [INDEX[c] for c in ("snap_seq", "snap_state_seq", "staleness_ms", "dyn_status", "drive_state", "drive_status",
+                            "write_status", "missed_total", "supervisor", "snap_new", "snap_transport_us",
+                            "snap_compute_us", "wake_ns", "prepare_us")] == list(range(_SNAP_SEQ, _TAIL_END)), \
+    "tick writes these columns as one slice"
+_CPU0 = INDEX["read_cpu_us"]
+assert [INDEX[c] for c in ("read_cpu_us", "update_cpu_us", "tick_cpu_us")] == list(range(_CPU0, _CPU0 + 3))
+_NAN = math.nan
 assert [INDEX[c] for c in ("t_s", "tick", "wake_late_us", "dt_us", "read_us", "poll_us", "update_us", "write_us",
                             "publish_us", "compute_us")] == list(range(10)), "tick writes the first ten columns by index"

@@ -33,9 +33,13 @@ def _columns():
     cols += [f"dist_{c}" for c in ("fx", "fy", "fz", "mx", "my", "mz", "abx", "aby", "abz")]
     cols += ["snap_seq", "snap_state_seq", "staleness_ms", "dyn_status", "drive_state", "drive_status",
              "write_status", "missed_total", "supervisor", "snap_new", "snap_transport_us", "snap_compute_us",
-             "wake_ns", "prepare_us"]
+             "wake_ns", "prepare_us", "read_cpu_us", "update_cpu_us", "tick_cpu_us"]
     # wake_ns: the tick's wake-up on the servo's CLOCK_MONOTONIC (exact below 104 days); prepare_us:
-    # the time ``Drive.prepare`` took in the wait before this tick (NaN if it was not called)
+    # the time ``Drive.prepare`` took in the wait before this tick (NaN if it was not called);
+    # read_cpu_us, update_cpu_us, tick_cpu_us: the servo thread's CPU time (``time.thread_time_ns``)
+    # of read + poll, of update, and of the whole tick (read to publish), beside the wall-clock
+    # read_us .. compute_us, so that time the machine took the CPU away is told apart from the code's
+    # own cost (real-time runs only; NaN in virtual time, where wall time is only the simulation's speed)
     return cols
 
 

@@ -38,6 +38,17 @@ def velocity_update(counts, prev_counts, metres_per_count, dt_s, tau_s, v, initi
     return True
 
 
+@njit(cache=True, nogil=True)
+def velocity_update_into(counts, prev_counts, metres_per_count, dt_s, tau_s, v, initialized, position, legs_out,
+                         rates_out):
+    """``velocity_update``, then the measured legs and the new rates copied out (the servo state's, in one call)."""
+    primed = velocity_update(counts, prev_counts, metres_per_count, dt_s, tau_s, v, initialized)
+    for j in range(6):
+        legs_out[j] = position[j]
+        rates_out[j] = v[j]
+    return primed
+
+
 class VelocityEstimator:
     """Preallocated state of the encoder-rate filter."""
 
@@ -52,6 +63,13 @@ class VelocityEstimator:
 
     def update(self, counts: np.ndarray, dt_s: float) -> np.ndarray:
         self.primed = velocity_update(counts, self.prev, self.q, dt_s, self.tau_s, self.v, self.primed)
+        return self.v
+
+    def update_into(self, counts: np.ndarray, dt_s: float, position_m: np.ndarray, legs_out: np.ndarray,
+                    rates_out: np.ndarray) -> np.ndarray:
+        """``update``, and ``position_m`` (m) and the rates (m/s) copied into ``legs_out``/``rates_out`` (6,)."""
+        self.primed = velocity_update_into(counts, self.prev, self.q, dt_s, self.tau_s, self.v, self.primed,
+                                           position_m, legs_out, rates_out)
         return self.v
 
     def reset(self) -> None:

@@ -17,6 +17,7 @@ Jacobian (``ldot = J @ twist``).
 from __future__ import annotations
 
 import numpy as np
+from numba import njit, types
 
 __all__ = ["TERMS", "DynamicsData", "copy_terms"]
 
@@ -76,8 +77,40 @@ class DynamicsData:
         return out
 
 
+_V, _M = types.float64[::1], types.float64[:, ::1]
+_RV = types.Array(types.float64, 1, "C", readonly=True)
+_RM = types.Array(types.float64, 2, "C", readonly=True)
+
+
+@njit([types.boolean(_V, _V, _M, _V, _V, _M, src_v, src_v, src_m, src_v, src_v, src_m)
+       for src_v, src_m in ((_V, _M), (_RV, _RM))], cache=True, nogil=True)
+def _copy_terms_kernel(pose, twist, M, V, G, J, pose_s, twist_s, M_s, V_s, G_s, J_s):
+    """Copy the six terms in one call; False (nothing copied) unless every shape matches its source's."""
+    if pose.shape != pose_s.shape or twist.shape != twist_s.shape or M.shape != M_s.shape \
+            or V.shape != V_s.shape or G.shape != G_s.shape or J.shape != J_s.shape:
+        return False
+    pose[:] = pose_s
+    twist[:] = twist_s
+    M[:, :] = M_s
+    V[:] = V_s
+    G[:] = G_s
+    J[:, :] = J_s
+    return True
+
+
 def copy_terms(dst, src) -> None:
-    """Copy ``pose``, ``twist``, ``M``, ``V``, ``G``, ``J`` from ``src`` into ``dst``'s own arrays (no allocation)."""
+    """Copy ``pose``, ``twist``, ``M``, ``V``, ``G``, ``J`` from ``src`` into ``dst``'s own arrays (no allocation).
+
+    One compiled call when all twelve are C-contiguous float64 arrays with matching shapes (the
+    servo's and the server's own buffers, every tick); numpy's assignment (with its broadcasting
+    and conversions) otherwise. Both copy the same values.
+    """
+    try:
+        if _copy_terms_kernel(dst.pose, dst.twist, dst.M, dst.V, dst.G, dst.J,
+                              src.pose, src.twist, src.M, src.V, src.G, src.J):
+            return
+    except TypeError:  # another dtype, layout or a read-only target: numpy's assignment below
+        pass
     dst.pose[:] = src.pose
     dst.twist[:] = src.twist
     dst.M[:] = src.M
