@@ -21,7 +21,10 @@ from protocol.link import DynamicsLink
 from protocol.messages import DynamicsSnapshot
 
 from .compute import DynamicsComputer
-from .timing import StalenessModel
+from .timing import MAX_TRANSPORT_MS, StalenessModel
+
+#: States the simulated link keeps (one per tick): MAX_TRANSPORT_MS at the shortest --period (0.1 ms), and some.
+HISTORY = int(MAX_TRANSPORT_MS / 0.1) + 8
 
 __all__ = ["SimulatedLink", "TraceSource", "StalenessModel"]
 
@@ -56,8 +59,12 @@ class SimulatedLink(DynamicsLink):
         self._hist: dict = {}  # recent states by tick (trace replay)
         self._free: list = []  # recycled snapshot objects
         self._last = None  # the snapshot delivered at the previous poll
-        self._bufs = ((np.zeros(6), np.zeros(6)), (np.zeros(6), np.zeros(6)))  # this tick's state, the last's
-        self._flip = 0
+        # the last HISTORY states (the pc model's transport looks back up to MAX_TRANSPORT_MS)
+        self._slots = [(np.zeros(6), np.zeros(6)) for _ in range(HISTORY)]
+        self._ring: list = [None] * HISTORY
+        self._n_taken = 0
+        self._up_ns = int(round(model.up_ms * 1e6))
+        self._down_ns = int(round(model.down_ms * 1e6))
 
     @property
     def counts(self) -> dict:
@@ -66,7 +73,11 @@ class SimulatedLink(DynamicsLink):
     def publish(self, state, now_ns: int) -> None:
         pass  # the state was taken in poll (same tick)
 
-    def _compute(self, src, start_ns: int, deliver_ns: int) -> None:
+    def _compute(self, src, start_ns: int, end_ns: int, deliver_ns: int | None = None) -> None:
+        """Compute from state ``src``: the cycle runs ``start_ns`` -> ``end_ns`` (its publish time) and the
+        snapshot reaches the servo at ``deliver_ns`` (``end_ns``: no transport)."""
+        if deliver_ns is None:
+            deliver_ns = end_ns
         seq_s, sample_ns, legs, rates = src
         c = self.computer
         ok = c.compute(legs, rates)
@@ -77,26 +88,38 @@ class SimulatedLink(DynamicsLink):
         # snapshots are recycled: the servo copies what it accepts, so a delivered one is free again
         snap = self._free.pop() if self._free else DynamicsSnapshot.empty()
         snap.run_id, snap.seq, snap.state_seq, snap.state_sample_time_ns = self.run_id, self.seq, seq_s, sample_ns
-        snap.compute_start_ns, snap.compute_end_ns, snap.publish_time_ns = start_ns, deliver_ns, deliver_ns
+        snap.compute_start_ns, snap.compute_end_ns, snap.publish_time_ns = start_ns, end_ns, end_ns
         snap.set_terms(c.data)
         snap.server_id = "sim"
         heapq.heappush(self._pending, (deliver_ns, self.seq, snap))
         self.seq += 1
 
     def _take(self, state) -> tuple:
-        """This tick's state as ``(seq, sample_ns, legs, rates)``, its arrays copied into the older of two buffers.
+        """This tick's state as ``(seq, sample_ns, legs, rates)``, its arrays copied into the ring's next slot.
 
-        The newest two states are all a timing model but ``trace`` looks back to (``pc`` starts a
-        cycle from the previous tick's state), so two buffers, used in turn, hold them; a trace
-        replay keeps many, and copies each.
+        The ring (``HISTORY`` preallocated slots, used in turn) holds the states a timing model
+        looks back to: ``pc`` starts a cycle from the newest state that has reached the server,
+        the last tick's or, with transport, an older one; a trace replay keeps its own copies.
         """
         if self.model.kind == "trace":
             return state.seq, state.sample_time_ns, state.legs_m.copy(), state.leg_rates_mps.copy()
-        self._flip ^= 1
-        legs, rates = self._bufs[self._flip]
+        i = self._n_taken % HISTORY
+        self._n_taken += 1
+        legs, rates = self._slots[i]
         legs[:] = state.legs_m
         rates[:] = state.leg_rates_mps
-        return state.seq, state.sample_time_ns, legs, rates
+        cur = (state.seq, state.sample_time_ns, legs, rates)
+        self._ring[i] = cur
+        return cur
+
+    def _arrived_by(self, t_ns: int) -> tuple:
+        """The newest kept state sampled at or before ``t_ns`` (the oldest kept if none is)."""
+        n = self._n_taken
+        for j in range(n - 1, max(n - HISTORY, 0) - 1, -1):
+            st = self._ring[j % HISTORY]
+            if st[1] <= t_ns:
+                return st
+        return self._ring[max(n - HISTORY, 0) % HISTORY]
 
     def poll(self, now_ns: int, state):
         m = self.model
@@ -116,7 +139,18 @@ class SimulatedLink(DynamicsLink):
                 p = int(round(m.a_ms * 1e6))
                 while self._next_ns <= now_ns:
                     self._next_ns += p
-        elif kind == "pc":
+        elif kind == "pc" and m.transported:
+            up, down = self._up_ns, self._down_ns
+            if self._next_ns is None:
+                self._next_ns = now_ns + up  # the server's first cycle starts when the first state reaches it
+            while self._next_ns <= now_ns:
+                start = self._next_ns
+                # the newest servo state that has reached the server at the cycle's start
+                src = self._arrived_by(start - up)
+                dur = int(round(self.rng.uniform(m.a_ms, m.b_ms) * 1e6))
+                self._compute(src, start, start + dur, start + dur + down)
+                self._next_ns = start + max(dur, 1)
+        elif kind in ("pc", "pc0"):  # no transport: the model as it was before issue 14, bit for bit
             if self._next_ns is None:
                 self._next_ns = now_ns
             while self._next_ns <= now_ns:

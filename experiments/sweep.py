@@ -192,7 +192,7 @@ def _model_axes(staleness: str) -> tuple[float | None, float]:
         return 0.5 * (float(parts[1]) + float(parts[2])), 1.0
     if k == "period":
         return float(parts[2]), float(parts[1])
-    if k == "pc":
+    if k in ("pc", "pc0"):
         return None, 0.5 * (float(parts[1]) + float(parts[2]))
     return None, None  # frozen, trace
 

@@ -165,7 +165,8 @@ class Spec:
     option : str
         The option's name for errors (``"--staleness"``).
     forms : mapping of str to sequence of str
-        For each kind, the names of its numeric arguments (``{"pc": ("A", "B"), "none": ()}``).
+        For each kind, the names of its numeric arguments (``{"pc": ("A", "B"), "none": ()}``);
+        names in square brackets are optional trailing ones (``("A", "B", "[T]")``: two or three).
     help : str
         What is allowed, as a phrase (``"must be none, const:D, ... (ms, 0 <= A <= B)"``).
     path_kinds : sequence of str
@@ -184,7 +185,8 @@ class Spec:
         """``"pc:2:3"`` -> ``("pc", (2.0, 3.0))``; a path kind gives ``(kind, (path,))``.
 
         Every argument must be a finite number (>= 0 unless ``nonneg`` is False); the count must
-        match the kind's form. Anything else raises ``OptionError(option, text, help)``.
+        match the kind's form (its required names, plus at most its optional ones: only the
+        numbers given are returned). Anything else raises ``OptionError(option, text, help)``.
         """
         s = str(text)
         kind, _, rest = s.partition(":")
@@ -196,7 +198,8 @@ class Spec:
         if names is None:
             raise OptionError(self.option, text, self.help)
         parts = rest.split(":") if rest else []
-        if len(parts) != len(names) or (not names and ":" in s):
+        required = sum(1 for n in names if not n.startswith("["))
+        if not required <= len(parts) <= len(names) or (not names and ":" in s):
             raise OptionError(self.option, text, self.help)
         try:
             vals = tuple(float(p) for p in parts)

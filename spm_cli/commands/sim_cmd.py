@@ -75,7 +75,9 @@ class Simulate:
         add_run_options(p)
         p.add_argument("--staleness", default="pc:2:3", metavar="MODEL",
                        help="snapshot timing: none, const:D, uniform:A:B, period:P:D, pc:A:B (default pc:2:3, the "
-                            "paper's PC), frozen, trace:RUN_DIR (ms)")
+                            "paper's PC between two processes: 0.2 ms transport to it, 0.1 ms back, as spm bench "
+                            "measures here; pc:A:B:UP:DOWN or pc:A:B:T to set it), pc0:A:B (the PC without "
+                            "transport: the default before issue 14), frozen, trace:RUN_DIR (ms)")
 
     def run(self, args):
         from experiments.simulate import RunOptions, simulate

@@ -158,7 +158,8 @@ AUTH = ["{FIX}/missing.json", "{FIX}/not_json.json", "{FIX}/list.json", "{FIX}/a
         "{FIX}/creds_open.json"]
 AUTH_SHORT = ["{FIX}/missing.json", "{FIX}/auth_nodict.json", "{FIX}/creds_open.json"]
 TLS_REST = ("--tls-cert", "{FIX}/a_file.txt", "--tls-key", "{FIX}/a_file.txt")  # the other two TLS files
-STALENESS = ["bogus", "uniform:5:1", "trace:{FIX}/empty_dir", "trace:{FIX}/trace_bad"]
+STALENESS = ["bogus", "uniform:5:1", "trace:{FIX}/empty_dir", "trace:{FIX}/trace_bad", "pc:2:3:11", "pc:2:3:1:2:3",
+             "pc:2:3:-0.1", "pc0:2:3:0.1", "pc0:3:2", "pc:2:3:nan"]
 # not tcp://HOST:PORT (no port, no host, port out of range, another protocol) nor local:N with 1 <= N <= 256
 SCHEDULER = ["bogus", "tcp://127.0.0.1", "tcp://:8786", "tcp://127.0.0.1:99999", "tls://127.0.0.1:8786", "local:0",
              "local:abc", "local:1.5", "local:257", ""]
