@@ -252,8 +252,17 @@ def loop_comparison(seconds: float = 6.0, quick: bool = False) -> dict:
     bare = np.concatenate([bare1, bare2])
     servo_wake = cols["wake_late_us"]
     tick = cols["compute_us"]
+    cpu = cols["tick_cpu_us"]
+    cpu_stage = {"read_and_poll": cols["read_cpu_us"], "update": cols["update_cpu_us"],
+                 "write_and_publish": cpu - cols["read_cpu_us"] - cols["update_cpu_us"]}
     return {
+        # the real servo's tick (read -> publish, a spm launch run): wall time, and the servo thread's CPU
+        # time of the same ticks (time.thread_time_ns), which the machine's preemption does not inflate
         "servo_tick_us": {"p50": float(np.percentile(tick, 50)), "p99": float(np.percentile(tick, 99))},
+        "servo_tick_cpu_us": _pct(cpu),
+        "servo_stage_us": {k: float(np.nanpercentile(cols[f"{k}_us"], 50))
+                           for k in ("read", "poll", "update", "write", "publish")},
+        "servo_stage_cpu_us": {k: float(np.nanpercentile(v, 50)) for k, v in cpu_stage.items()},
         # the simulated drive integrates its plant in the wait before each tick (Drive.prepare): its
         # cost, outside servo_tick_us (read -> publish), shown here so that none of the loop's work is hidden
         "drive_prepare_us": _pct(cols["prepare_us"]),

@@ -402,6 +402,7 @@ def summarize_run(run_dir: Path, setup: RunSetup, opts: LaunchOptions, rc_servo,
         "loop": {"period_us": _pct(cols["dt_us"][1:]), "wake_latency_us": _pct(cols["wake_late_us"]),
                  "deadline_misses": servo.get("deadline_misses"), "ticks": int(cols["t_s"].size),
                  "overruns": servo.get("overruns"), "tick_compute_us": _pct(cols["compute_us"]),
+                 "tick_cpu_us": _pct(cols["tick_cpu_us"]),  # the same read -> publish in the thread's CPU time
                  # the drive's own work for the next sample, done while the loop waits (Drive.prepare):
                  # the simulated drive's plant integration, outside the tick's read -> publish
                  "drive_prepare_us": _pct(cols["prepare_us"])},

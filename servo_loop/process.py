@@ -360,6 +360,10 @@ def summarise(parts: ServoParts, loop: ServoLoop, link_counts: dict, control_cou
         "wake_latency_us": _pct(cols["wake_late_us"]),
         "tick_compute_us": _pct(cols["compute_us"]),
         "stage_us": {k: _pct(cols[f"{k}_us"]) for k in ("read", "poll", "update", "write", "publish")},
+        # the same tick in the servo thread's CPU time: what the code cost, whatever the machine took away
+        "tick_cpu_us": _pct(cols["tick_cpu_us"]),
+        "stage_cpu_us": {"read_and_poll": _pct(cols["read_cpu_us"]), "update": _pct(cols["update_cpu_us"]),
+                         "write_and_publish": _pct(cols["tick_cpu_us"] - cols["read_cpu_us"] - cols["update_cpu_us"])},
         "drive_prepare_us": _pct(cols["prepare_us"]),  # Drive.prepare, in the wait before each tick
         "staleness_ms": _pct(cols["staleness_ms"]),
         "transport_us": _pct(cols["snap_transport_us"][new]),
