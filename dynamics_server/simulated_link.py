@@ -25,6 +25,7 @@ from .timing import MAX_TRANSPORT_MS, StalenessModel
 
 #: States the simulated link keeps (one per tick): MAX_TRANSPORT_MS at the shortest --period (0.1 ms), and some.
 HISTORY = int(MAX_TRANSPORT_MS / 0.1) + 8
+_DRAW_BATCH = 256
 
 __all__ = ["SimulatedLink", "TraceSource", "StalenessModel"]
 
@@ -65,6 +66,23 @@ class SimulatedLink(DynamicsLink):
         self._n_taken = 0
         self._up_ns = int(round(model.up_ms * 1e6))
         self._down_ns = int(round(model.down_ms * 1e6))
+        self._kind = "pc-transport" if model.transported else ("pc" if model.kind == "pc0" else model.kind)
+        self._draws: list = []  # the next uniform(a_ms, b_ms) draws, in the order the model asks for them
+        self._drawn = 0
+
+    def _uniform_ms(self) -> float:
+        """The model's next ``rng.uniform(a_ms, b_ms)``: drawn in batches, the same numbers in the same order.
+
+        numpy's ``Generator.uniform(a, b, size=n)`` gives exactly the n values n scalar calls would
+        (``a + (b - a) * next_double``, one double each), and nothing else draws from this link's
+        generator, so a batch changes no run; a scalar call costs ~2-4 us here, a batch's share 0.1.
+        """
+        i = self._drawn
+        if i == len(self._draws):
+            self._draws = self.rng.uniform(self.model.a_ms, self.model.b_ms, size=_DRAW_BATCH).tolist()
+            i = 0
+        self._drawn = i + 1
+        return self._draws[i]
 
     @property
     def counts(self) -> dict:
@@ -81,9 +99,10 @@ class SimulatedLink(DynamicsLink):
         seq_s, sample_ns, legs, rates = src
         c = self.computer
         ok = c.compute(legs, rates)
-        self._counts["computed"] += 1
+        counts = self._counts
+        counts["computed"] += 1
         if not ok:
-            self._counts["fk_failed"] += 1
+            counts["fk_failed"] += 1
             return
         # snapshots are recycled: the servo copies what it accepts, so a delivered one is free again
         snap = self._free.pop() if self._free else DynamicsSnapshot.empty()
@@ -101,7 +120,7 @@ class SimulatedLink(DynamicsLink):
         looks back to: ``pc`` starts a cycle from the newest state that has reached the server,
         the last tick's or, with transport, an older one; a trace replay keeps its own copies.
         """
-        if self.model.kind == "trace":
+        if self._kind == "trace":
             return state.seq, state.sample_time_ns, state.legs_m.copy(), state.leg_rates_mps.copy()
         i = self._n_taken % HISTORY
         self._n_taken += 1
@@ -124,13 +143,23 @@ class SimulatedLink(DynamicsLink):
     def poll(self, now_ns: int, state):
         m = self.model
         cur = self._take(state)
-        kind = m.kind
-        if kind == "none":
+        kind = self._kind
+        if kind == "pc":  # (pc0, and pc with no transport) the model as it was before issue 14, bit for bit
+            if self._next_ns is None:
+                self._next_ns = now_ns
+            while self._next_ns <= now_ns:
+                start = self._next_ns
+                # the newest servo state at the cycle's start
+                src = cur if start >= cur[1] or self._prev is None else self._prev
+                dur = int(round(self._uniform_ms() * 1e6))
+                self._compute(src, start, start + dur)
+                self._next_ns = start + max(dur, 1)
+        elif kind == "none":
             self._compute(cur, now_ns, now_ns)
         elif kind == "const":
             self._compute(cur, now_ns, cur[1] + int(round(m.a_ms * 1e6)))
         elif kind == "uniform":
-            self._compute(cur, now_ns, cur[1] + int(round(self.rng.uniform(m.a_ms, m.b_ms) * 1e6)))
+            self._compute(cur, now_ns, cur[1] + int(round(self._uniform_ms() * 1e6)))
         elif kind == "period":
             if self._next_ns is None:
                 self._next_ns = now_ns
@@ -139,7 +168,7 @@ class SimulatedLink(DynamicsLink):
                 p = int(round(m.a_ms * 1e6))
                 while self._next_ns <= now_ns:
                     self._next_ns += p
-        elif kind == "pc" and m.transported:
+        elif kind == "pc-transport":
             up, down = self._up_ns, self._down_ns
             if self._next_ns is None:
                 self._next_ns = now_ns + up  # the server's first cycle starts when the first state reaches it
@@ -147,18 +176,8 @@ class SimulatedLink(DynamicsLink):
                 start = self._next_ns
                 # the newest servo state that has reached the server at the cycle's start
                 src = self._arrived_by(start - up)
-                dur = int(round(self.rng.uniform(m.a_ms, m.b_ms) * 1e6))
+                dur = int(round(self._uniform_ms() * 1e6))
                 self._compute(src, start, start + dur, start + dur + down)
-                self._next_ns = start + max(dur, 1)
-        elif kind in ("pc", "pc0"):  # no transport: the model as it was before issue 14, bit for bit
-            if self._next_ns is None:
-                self._next_ns = now_ns
-            while self._next_ns <= now_ns:
-                start = self._next_ns
-                # the newest servo state at the cycle's start
-                src = cur if start >= cur[1] or self._prev is None else self._prev
-                dur = int(round(self.rng.uniform(m.a_ms, m.b_ms) * 1e6))
-                self._compute(src, start, start + dur)
                 self._next_ns = start + max(dur, 1)
         elif kind == "trace":
             self._hist[cur[0]] = cur
