@@ -92,21 +92,42 @@ def _be(data, p, nbytes):
     return x
 
 
+@intrinsic
+def _load_u64(typingctx, buf, p):
+    """The 8 bytes at ``buf[p]`` as one native uint64 (an unaligned load; the caller checks ``p + 8 <= len``)."""
+    if not isinstance(buf, types.Buffer) or buf.dtype != types.uint8:
+        return None
+
+    def codegen(context, builder, sig, args):
+        arr = context.make_array(sig.args[0])(context, builder, args[0])
+        ptr = builder.bitcast(builder.gep(arr.data, [args[1]]), ir.IntType(64).as_pointer())
+        return builder.load(ptr, align=1)
+
+    return types.uint64(buf, types.intp), codegen
+
+
 @njit(cache=True, nogil=True)
-def _le_f64(data, p):
-    """The little-endian float64 at ``data[p]``."""
+def _le_u64(data, p):
+    """The little-endian uint64 at ``data[p]``: one load on a little-endian host, byte by byte otherwise."""
+    if LITTLE_ENDIAN_HOST:
+        return _load_u64(data, p)
     x = np.uint64(0)
     for i in range(7, -1, -1):
         x = (x << np.uint64(8)) | np.uint64(data[p + i])
-    return _f64_from_bits(x)
+    return x
+
+
+@njit(cache=True, nogil=True)
+def _le_f64(data, p):
+    """The little-endian float64 at ``data[p]``."""
+    return _f64_from_bits(_le_u64(data, p))
 
 
 @njit(cache=True, nogil=True)
 def _finite_le(data, p, n):
     """Every one of the ``n`` little-endian float64 at ``data[p]`` is finite (its exponent is not all ones)."""
     for i in range(n):
-        hi = (np.uint64(data[p + 8 * i + 7] & 0x7F) << np.uint64(4)) | np.uint64(data[p + 8 * i + 6] >> 4)
-        if hi == np.uint64(0x7FF):
+        if (_le_u64(data, p + 8 * i) >> np.uint64(52)) & np.uint64(0x7FF) == np.uint64(0x7FF):
             return False
     return True
 
