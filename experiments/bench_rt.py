@@ -169,6 +169,51 @@ def codec_us(n: int = 5000) -> float:
     return float(np.median(t))
 
 
+def codec_parts_us(n: int = 5000) -> dict:
+    """The servo's own codec calls, each alone (us, median of 5 batches of ``n``).
+
+    ``codec_decode_snapshot_us``: ``decode_snapshot_into`` of one snapshot into a preallocated
+    one, as the servo's gate decodes every received snapshot (all checks: schema, fields,
+    bounds, finiteness, ordered timestamps, SPD ``M``); ``codec_encode_state_us``: the servo's
+    ``ServoStateEncoder`` of one servo state, as it publishes every tick.
+    """
+    from protocol.codec import ServoStateEncoder, decode_snapshot_into, encode
+    from protocol.messages import DynamicsSnapshot, ServoState
+
+    rng = np.random.default_rng(0)
+    snap = DynamicsSnapshot.empty()
+    a = rng.normal(size=(6, 6))
+    snap.M[:] = a @ a.T + 6 * np.eye(6)
+    for arr in (snap.pose, snap.twist, snap.V, snap.G, snap.J):
+        arr[...] = rng.normal(size=arr.shape)
+    snap.run_id, snap.seq, snap.state_seq, snap.fk_iterations, snap.fk_residual_m = 2**63 + 7, 4000, 9990, 2, 1e-12
+    t = time.monotonic_ns()
+    snap.state_sample_time_ns, snap.compute_start_ns, snap.compute_end_ns, snap.publish_time_ns = \
+        t, t + 10_000, t + 2_000_000, t + 2_010_000
+    snap.fk_converged, snap.server_id = True, "dynamics-server"
+    data, out = encode(snap), DynamicsSnapshot.empty()
+    state = ServoState.empty()
+    state.run_id, state.seq, state.sample_time_ns, state.drive_state, state.drive_status = 2**63 + 7, 9999, t, 7, 0x1237
+    state.legs_m[:] = rng.uniform(0.6, 0.9, 6)
+    state.leg_rates_mps[:] = rng.normal(size=6) * 0.1
+    enc = ServoStateEncoder()
+    return {"codec_decode_snapshot_us": _median_us(lambda: decode_snapshot_into(data, out), n),
+            "codec_encode_state_us": _median_us(lambda: enc(state), n)}
+
+
+def _median_us(fn, n: int, warmup: int = 200, repeats: int = 5) -> float:
+    """Median over ``repeats`` batches of the mean time of ``n`` calls of ``fn`` (us)."""
+    for _ in range(warmup):
+        fn()
+    t = []
+    for _ in range(repeats):
+        t0 = time.perf_counter_ns()
+        for _ in range(n):
+            fn()
+        t.append((time.perf_counter_ns() - t0) / n / 1e3)
+    return float(np.median(t))
+
+
 def bare_loop(seconds: float, period_ns: int = 1_000_000) -> np.ndarray:
     """A loop that does nothing, on the servo's clock and deadlines; wake-up latencies (us)."""
     from servo_loop.clock import RealClock
@@ -207,8 +252,17 @@ def loop_comparison(seconds: float = 6.0, quick: bool = False) -> dict:
     bare = np.concatenate([bare1, bare2])
     servo_wake = cols["wake_late_us"]
     tick = cols["compute_us"]
+    cpu = cols["tick_cpu_us"]
+    cpu_stage = {"read_and_poll": cols["read_cpu_us"], "update": cols["update_cpu_us"],
+                 "write_and_publish": cpu - cols["read_cpu_us"] - cols["update_cpu_us"]}
     return {
+        # the real servo's tick (read -> publish, a spm launch run): wall time, and the servo thread's CPU
+        # time of the same ticks (time.thread_time_ns), which the machine's preemption does not inflate
         "servo_tick_us": {"p50": float(np.percentile(tick, 50)), "p99": float(np.percentile(tick, 99))},
+        "servo_tick_cpu_us": _pct(cpu),
+        "servo_stage_us": {k: float(np.nanpercentile(cols[f"{k}_us"], 50))
+                           for k in ("read", "poll", "update", "write", "publish")},
+        "servo_stage_cpu_us": {k: float(np.nanpercentile(v, 50)) for k, v in cpu_stage.items()},
         # the simulated drive integrates its plant in the wait before each tick (Drive.prepare): its
         # cost, outside servo_tick_us (read -> publish), shown here so that none of the loop's work is hidden
         "drive_prepare_us": _pct(cols["prepare_us"]),
