@@ -1,5 +1,5 @@
 # Set-up and everyday commands. Only Python >= 3.11 and make are needed: `make install`
-# creates .venv and installs the project with its test and plot extras.
+# creates .venv and installs the project with its test, plot and fieldbus extras.
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -12,7 +12,7 @@ install: $(STAMP)
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test,plot]'
+	$(BIN)/python -m pip install --quiet -e '.[test,plot,fieldbus]'
 	@touch $(STAMP)
 
 demo: install
