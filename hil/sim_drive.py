@@ -119,11 +119,22 @@ class SimulatedDrive(Drive):
             t_trip = self._t_last_write + wd
             if t_trip > self._t_ns:
                 self._advance_segments(t_trip)
-            self._sm.fault(FaultCode.COMMUNICATION)  # fault reaction: the quick-stop ramp, then the brakes
             self.watchdog_trips += 1
+            self._fault_reaction(FaultCode.COMMUNICATION)
+        self._advance_segments(now_ns)
+
+    def _fault_reaction(self, code: FaultCode) -> None:
+        """A fault whose reaction is the quick-stop ramp, then the brakes (FAULT once at rest)."""
+        if self._sm.state in (DriveState.FAULT, DriveState.FAULT_REACTION_ACTIVE):
+            return
+        ramping = self._mode == QUICK_STOP
+        self._sm.fault(code)
+        if self._mode == TORQUE:
             self.plant.start_quick_stop()
             self._mode = QUICK_STOP
-        self._advance_segments(now_ns)
+        elif not ramping:  # braked: nothing moves, the reaction is complete at once
+            self._brake()
+            self._sm.fault_reaction_done()
 
     def _advance_segments(self, now_ns: int) -> None:
         """Integrate the plant up to ``now_ns``: the old command until a latched write, the new one after."""
@@ -276,13 +287,24 @@ class SimulatedDrive(Drive):
 
     # ---------------------------------------------------------------- fault injection (tests)
     def inject_fault(self, now_ns: int, code: FaultCode = FaultCode.INJECTED) -> None:
+        """A fault detected at ``now_ns``: torque off and brakes on at once (latched until FAULT_RESET)."""
         self._advance_to(now_ns)
         self._fault(code)
+
+    def fault_reaction(self, now_ns: int, code: FaultCode = FaultCode.COMMUNICATION) -> None:
+        """A fault at ``now_ns`` whose reaction is the quick-stop ramp, then the brakes (a lost master's)."""
+        self._advance_to(now_ns)
+        self._fault_reaction(code)
 
     @property
     def true_lengths(self) -> np.ndarray:
         """The plant's true leg lengths at the last read (simulation truth, m)."""
         return self._lengths
+
+    @property
+    def time_ns(self) -> int | None:
+        """How far the plant is integrated (ns, the caller's clock); None before the first call."""
+        return self._t_ns
 
     @property
     def brakes_engaged(self) -> bool:

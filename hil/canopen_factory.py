@@ -1,0 +1,185 @@
+"""The CANopen drive against the drive node in its own process: the rig (namespace + node) and the conformance factory.
+
+:class:`Rig` creates the project's CAN namespace (udp_multicast, the default here), starts
+``python -m hil.drive_node --control`` on it and stops both; ``reset()`` gives a fresh rig
+(the plant at home, the drive at power-up) between tests, as re-seating a test bench would.
+``conformance_node()`` is the ``SPM_DRIVE_FACTORY`` entry::
+
+    SPM_DRIVE_FACTORY=hil.canopen_factory:conformance_node .venv/bin/python -m pytest \\
+        tests/test_drive_conformance.py -k conformance_node
+
+It shares one rig per process (started on first use, stopped at exit) and returns a new,
+unopened :class:`servo_loop.fieldbus.canopen_drive.Cia402CanopenDrive` on the real clock. The
+clock names each coming deadline to the drive while it waits, as ``ServoLoop`` does
+(``Drive.prepare``: the SYNC goes out there), so the suite sees the drive's timing as the
+servo does: a sample is at most about one period old when read.
+
+Timeouts are this VM's: it stalls for 20-300 ms now and then, so the conformance factory
+gives the heartbeat consumers 50 misses of 10 ms and the node's SYNC-loss reaction 500 cycles,
+against the defaults (3 x 10 ms, 250 cycles) a run uses. A stall still makes a read stale.
+"""
+
+from __future__ import annotations
+
+import atexit
+import json
+import os
+import secrets
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from servo_loop.clock import RealClock
+from servo_loop.drive import PREPARE_MARGIN_NS
+from servo_loop.fieldbus import mapping as M
+from servo_loop.fieldbus import transport as T
+from servo_loop.fieldbus.canopen_drive import CanopenDriveConfig, Cia402CanopenDrive
+from servo_loop.fieldbus.truth_ring import FILE_NAME as RING_FILE
+from spm_model import default_params
+
+NS_PREFIX = "spmcan-"
+
+
+def remove_stale_namespaces() -> None:
+    """Namespaces ``spmcan-<pid>-<hex>`` whose creating process is gone (killed before it could clean up)."""
+    if not os.path.isdir("/run/netns"):
+        return
+    for name in os.listdir("/run/netns"):
+        parts = name[len(NS_PREFIX):].split("-")
+        if name.startswith(NS_PREFIX) and len(parts) == 2 and parts[0].isdigit() \
+                and not os.path.exists(f"/proc/{parts[0]}"):
+            T.remove_namespace(name)
+
+
+class Rig:
+    """A CAN namespace of its own and a drive node process on it; ``close()`` leaves nothing behind."""
+
+    def __init__(self, node_id: int = 2, run_dir: str | None = None, extra_args: tuple = ()):
+        remove_stale_namespaces()
+        self.netns = f"{NS_PREFIX}{os.getpid()}-{secrets.token_hex(2)}"
+        self.spec = T.TransportSpec(netns=self.netns, port=40000 + secrets.randbelow(20000))
+        self.node_id = node_id
+        self._tmp = None
+        if run_dir is None:
+            self._tmp = tempfile.TemporaryDirectory(prefix="spm-drive-node-")
+            run_dir = self._tmp.name
+        self.run_dir = Path(run_dir)
+        self.ring = str(self.run_dir / RING_FILE)
+        self.proc = None
+        self._lock = threading.Lock()
+        T.create_namespace(self.netns)
+        try:
+            opts = self.spec.to_options()
+            argv = [sys.executable, "-m", "hil.drive_node", "--interface", opts["interface"], "--channel",
+                    opts["channel"], "--netns", opts["netns"], "--port", opts["port"], "--node-id", str(node_id), "--run-dir", str(run_dir),
+                    "--control", *extra_args]
+            env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+                [str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")])}
+            self.proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env,
+                                         start_new_session=True)
+            line = self._line(60.0)
+            if not line.get("ready"):
+                raise T.TransportSetupError(f"the drive node did not start: {line}")
+        except BaseException:
+            self.close()
+            raise
+
+    def _line(self, timeout_s: float) -> dict:
+        out = {}
+
+        def rd():
+            out["line"] = self.proc.stdout.readline()
+
+        t = threading.Thread(target=rd, daemon=True)
+        t.start()
+        t.join(timeout_s)
+        text = out.get("line", "")
+        if not text:
+            return {"error": f"no answer from the drive node within {timeout_s:g} s (exit {self.proc.poll()})"}
+        return json.loads(text)
+
+    def reset(self) -> None:
+        """A fresh rig: the plant at home, the drive at power-up (NMT boot-up), the EDS defaults."""
+        with self._lock:
+            self.proc.stdin.write("reset\n")
+            self.proc.stdin.flush()
+            ans = self._line(10.0)
+            if not ans.get("reset"):
+                raise RuntimeError(f"the drive node did not reset: {ans}")
+
+    def close(self) -> None:
+        p, self.proc = self.proc, None
+        if p is not None:
+            try:
+                p.stdin.write("quit\n")
+                p.stdin.flush()
+            except (OSError, ValueError):
+                pass
+            try:
+                p.wait(3.0)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGTERM)
+                try:
+                    p.wait(3.0)
+                except subprocess.TimeoutExpired:
+                    os.killpg(p.pid, signal.SIGKILL)
+                    p.wait()
+        T.remove_namespace(self.netns)
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+
+
+class PreparingClock(RealClock):
+    """The real clock, naming each deadline to the drive while waiting for it, as ``ServoLoop`` does."""
+
+    def __init__(self, drive, spin_us: float = 300.0):
+        super().__init__(spin_us=spin_us)
+        self.drive = drive
+
+    def sleep_until(self, deadline_ns: int) -> int:
+        if deadline_ns - self.now_ns() > PREPARE_MARGIN_NS:
+            self.drive.prepare(deadline_ns)
+        return super().sleep_until(deadline_ns)
+
+
+_RIG: Rig | None = None
+
+
+def shared_rig() -> Rig:
+    global _RIG
+    if _RIG is None:
+        _RIG = Rig()
+        atexit.register(_close_shared)
+    return _RIG
+
+
+def _close_shared() -> None:
+    global _RIG
+    rig, _RIG = _RIG, None
+    if rig is not None:
+        rig.close()
+
+
+def conformance_node():
+    """``SPM_DRIVE_FACTORY`` entry: a fresh rig and a new, unopened CANopen master drive on it."""
+    from drive_conformance import DriveUnderTest  # tests/ is on sys.path under pytest
+
+    rig = shared_rig()
+    rig.reset()
+    cfg = CanopenDriveConfig(transport=rig.spec, node_id=rig.node_id, heartbeat_misses=50, sync_loss_cycles=500,
+                             truth_ring=rig.ring)
+    drive = Cia402CanopenDrive(default_params(), cfg)
+
+    def inject(now_ns: int) -> None:
+        drive.sdo_write(M.SIM_CONTROL, M.SIM_INJECT_CODE, 0x8611)  # a following error, raised at the next SYNC
+
+    return DriveUnderTest(drive=drive, clock=PreparingClock(drive), inject_fault=inject, still_tolerance_counts=1,
+                          max_sample_age_ns=2 * cfg.period_ns)
+
+
+conformance_node.conformance_name = "conformance_node"

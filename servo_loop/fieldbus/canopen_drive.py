@@ -1,0 +1,650 @@
+"""The CiA 402 master drive over CANopen: ``servo_loop.drive.Drive`` for a six-axis device, ``canopen`` over python-can.
+
+``open``: connect, NMT pre-operational, SDO configuration (mode 10 CST, the packed PDO mapping
+of :mod:`.mapping`, SYNC period, heartbeat producer and consumer, rated force, max torque,
+quick-stop option and ramp, abort-connection option) each read back and compared, written
+only where it differs, read back again; NMT operational; the first sample. The master is
+itself a ``canopen.LocalNode`` (``master_id``) so that its heartbeat is canopen's producer.
+
+Timing (``docs/writing_a_drive.md``, the worked CANopen section): the servo is the SYNC
+producer. ``prepare(deadline)``, called by the loop while it waits (at least 0.3 ms, in
+practice ~0.9 ms, before the deadline), sends the SYNC: the node latches the encoders and
+applies the torques of the last ``write`` at that SYNC, and its TPDOs are back before the
+deadline. ``read`` takes the newest complete set of TPDOs (all three), stamped with that
+SYNC's send time on ``CLOCK_MONOTONIC``; none new since the last read is ``STALE_SAMPLE``.
+``write`` sends the two packed RPDOs; they take effect at the next SYNC, which the next
+``prepare`` sends. A read with no SYNC since the previous read (a loop that never calls
+``prepare``, or a tick that skipped it) sends one itself, for the next read.
+
+Frames are received by canopen's ``can.Notifier`` thread: its callbacks fill preallocated
+buffers (a double buffer per TPDO set), and ``read`` only copies the newest one. Nothing
+raises inside ``read``/``write``/``prepare``: faults are bits. EMCY latches ``FAULT`` with
+the mapped code; no heartbeat of the node within ``heartbeat_misses * heartbeat_ms`` latches
+``COMM_ERROR`` and ``FAULT(COMMUNICATION)``.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import time
+from dataclasses import dataclass, field
+from typing import Mapping
+
+import numpy as np
+from numba import njit
+
+from spm_model import ParameterError, PlatformParams
+
+from ..drive import (PREPARE_MARGIN_NS, Cia402StateMachine, Drive, DriveCommand, DriveRequest, DriveState,
+                     EncoderSample, FaultCode, PlantTruth, Status)
+from . import cia402 as X
+from . import mapping as M
+from .pdo_struct import pdo_struct
+from .transport import TransportSetupError, TransportSpec, open_bus
+
+S, C = DriveState, DriveCommand
+_NOT_ENABLED, _LIMITED, _NON_FINITE, _BAD = (int(Status.NOT_ENABLED), int(Status.LIMITED), int(Status.NON_FINITE),
+                                              int(Status.BAD_COMMAND))
+_STALE, _COMM, _FAULT, _REFUSED = int(Status.STALE_SAMPLE), int(Status.COMM_ERROR), int(Status.FAULT), \
+    int(Status.REFUSED)
+_STATE_BITS = {st: 0 for st in DriveState}
+_STATE_BITS[S.FAULT] = _STATE_BITS[S.FAULT_REACTION_ACTIVE] = _FAULT
+_STATE_BITS[S.QUICK_STOP_ACTIVE] = int(Status.QUICK_STOP)
+_SYNC_RING = 64
+PRE_OPERATIONAL, OPERATIONAL = 127, 5
+
+
+class DriveSetupError(RuntimeError):
+    """The drive could not be opened (no answer, a configuration that does not read back); one line."""
+
+    def __init__(self, message: str):
+        super().__init__(" ".join(str(message).split()))
+
+
+def _int(options: Mapping[str, str], key: str, default: int, lo: int, hi: int, unit: str = "") -> int:
+    raw = options.get(key, default)
+    try:
+        v = int(str(raw), 0)
+    except ValueError:
+        raise ParameterError(key, raw, f"must be an integer in [{lo}, {hi}]{' ' + unit if unit else ''}") from None
+    if not lo <= v <= hi:
+        raise ParameterError(key, raw, f"must be an integer in [{lo}, {hi}]{' ' + unit if unit else ''}")
+    return v
+
+
+@dataclass(frozen=True)
+class CanopenDriveConfig:
+    """The master's options (validated; ``from_options`` parses ``--drive-option`` strings).
+
+    Heartbeats: both the node and the master produce one every ``heartbeat_ms``; each side
+    declares the other lost after ``heartbeat_misses`` periods (the consumer time). The node's
+    own SYNC-loss reaction follows ``sync_loss_cycles`` missed cycles (written to the simulated
+    node's 0x2000:2; a real drive has its own, vendor-specific, setting).
+    """
+
+    transport: TransportSpec = field(default_factory=TransportSpec)
+    node_id: int = 2
+    master_id: int = 1
+    heartbeat_ms: int = 10
+    heartbeat_misses: int = 3
+    sync_loss_cycles: int = 250
+    command_timeout_ms: int = 50
+    period_ns: int = 1_000_000
+    quick_stop_decel_mps2: float = 8.0
+    eds: str | None = None
+    truth_ring: str | None = None
+
+    def __post_init__(self):
+        for name, v, lo, hi in (("node_id", self.node_id, 1, 127), ("master_id", self.master_id, 1, 127),
+                                ("heartbeat_ms", self.heartbeat_ms, 1, 1000),
+                                ("heartbeat_misses", self.heartbeat_misses, 1, 1000),
+                                ("sync_loss_cycles", self.sync_loss_cycles, 0, 65535),
+                                ("command_timeout_ms", self.command_timeout_ms, 5, 1000),
+                                ("period_ns", self.period_ns, 250_000, 100_000_000)):
+            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+                raise ParameterError(name, v, f"must be an integer in [{lo}, {hi}]")
+        if self.node_id == self.master_id:
+            raise ParameterError("master_id", self.master_id, f"must differ from node_id {self.node_id}")
+        if not (math.isfinite(self.quick_stop_decel_mps2) and 0.1 <= self.quick_stop_decel_mps2 <= 100):
+            raise ParameterError("quick_stop_decel", self.quick_stop_decel_mps2, "must be in [0.1, 100] m/s^2")
+        M.check_budget(self.budget())
+
+    def budget(self) -> M.BusBudget:
+        return M.layout_budget(self.transport.bitrate_bps, self.period_ns * 1e-9, heartbeat_s=self.heartbeat_ms * 1e-3)
+
+    @property
+    def consumer_ms(self) -> int:
+        return self.heartbeat_ms * self.heartbeat_misses
+
+    @classmethod
+    def from_options(cls, options: Mapping[str, str], period_ns: int = 1_000_000, run_dir: str | None = None):
+        known = {"interface", "channel", "bitrate", "netns", "port", "node_id", "master_id", "heartbeat_ms",
+                 "heartbeat_misses", "sync_loss_cycles", "command_timeout_ms", "eds", "truth_ring"}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise ParameterError("--drive-option", unknown[0], f"is not an option of the canopen drive; allowed: "
+                                                               f"{', '.join(sorted(known))}")
+        ring = options.get("truth_ring")
+        if ring is None and run_dir:
+            from pathlib import Path
+
+            from .truth_ring import FILE_NAME
+
+            ring = str(Path(run_dir) / FILE_NAME)
+        return cls(transport=TransportSpec.from_options(options), node_id=_int(options, "node_id", 2, 1, 127),
+                   master_id=_int(options, "master_id", 1, 1, 127),
+                   heartbeat_ms=_int(options, "heartbeat_ms", 10, 1, 1000, "ms"),
+                   heartbeat_misses=_int(options, "heartbeat_misses", 3, 1, 1000),
+                   sync_loss_cycles=_int(options, "sync_loss_cycles", 250, 0, 65535),
+                   command_timeout_ms=_int(options, "command_timeout_ms", 50, 5, 1000, "ms"),
+                   period_ns=period_ns, eds=options.get("eds"), truth_ring=ring)
+
+
+@njit(cache=True, nogil=True)
+def clip_to_permille(force, peak, per_newton, out):
+    """Clip to +-peak, then per mille of the rated force, rounded, into ``out`` (int64); -1 if non-finite, 1 if clipped."""
+    for j in range(6):
+        if not (abs(force[j]) < np.inf):
+            return -1
+    limited = 0
+    for j in range(6):
+        f = force[j]
+        if f > peak:
+            f = peak
+            limited = 1
+        elif f < -peak:
+            f = -peak
+            limited = 1
+        v = math.floor(f * per_newton + 0.5)
+        out[j] = max(-32768, min(32767, v))
+    return limited
+
+
+class RingTruth(PlantTruth):
+    """The node's true state for the last sample, from its shared-memory ring (found by the SYNC's time)."""
+
+    def __init__(self, drive: "Cia402CanopenDrive", path: str):
+        from .truth_ring import TruthRingReader
+
+        self._drive = drive
+        self._path = path
+        self._reader = None
+        self._row = np.zeros(24)
+
+    def fill(self, pose_out, legs_out, disturbance_out) -> bool:
+        try:
+            if self._reader is None:
+                from .truth_ring import DIST, LEGS, POSE, TruthRingReader
+
+                self._reader = TruthRingReader(self._path)
+                self._sl = (POSE, LEGS, DIST)
+            if not self._reader.find(self._drive.last_sample_sync_ns, self._drive.period_ns, self._row):
+                return False
+            p, l, d = self._sl
+            pose_out[:] = self._row[p]
+            legs_out[:] = self._row[l]
+            disturbance_out[:] = self._row[d]
+            return True
+        except (OSError, ValueError):
+            return False
+
+
+class Cia402CanopenDrive(Drive):
+    """Six axes of one CiA 402 device in cyclic synchronous torque, over any python-can bus."""
+
+    name = "canopen"
+
+    def __init__(self, params: PlatformParams, config: CanopenDriveConfig | None = None):
+        act = params.actuator
+        self.cfg = config if config is not None else CanopenDriveConfig()
+        self.metres_per_count = act.metres_per_count
+        self.counts_offset_m = 0.5 * act.metres_per_count  # counts referred to the leg length, at the count's centre
+        self.peak_force_n = float(act.peak_force_n)
+        self.rated_force_n = float(act.rated_force_n)
+        self.period_ns = self.cfg.period_ns
+        self.budget = self.cfg.budget()
+        self._per_newton = 1000.0 / self.rated_force_n
+        self._net = self._node = self._master = None
+        self._operational = False
+        self._state = S.NOT_READY_TO_SWITCH_ON
+        self._axis_state = [S.NOT_READY_TO_SWITCH_ON] * M.N_AXES
+        self._fault_code = FaultCode.NONE
+        self._comm_lost = False
+        self._cw = 0
+        self.emcy_log: list[tuple[int, int, int]] = []  # (t_ns, code, error register)
+        self.heartbeat_lost = 0
+        # SYNC bookkeeping (main thread writes; the notifier thread reads _sync_seq)
+        self._sync_seq = 0
+        self._sync_t = np.zeros(_SYNC_RING, dtype=np.int64)
+        self._sync_deadline = -1
+        self._seq_at_last_read = 0
+        self.last_sample_sync_ns = 0
+        # the position set: pending per TPDO, then a double buffer of complete sets
+        self._tp_seq = [-1, -1, -1]
+        self._pend = np.zeros(M.N_AXES, dtype=np.int64)
+        self._done = np.zeros((2, M.N_AXES), dtype=np.int64)
+        self._done_seq = -1
+        self._returned_seq = -1
+        self._raw = np.zeros(M.N_AXES, dtype=np.int64)
+        self._last_raw = np.zeros(M.N_AXES, dtype=np.int64)
+        self._counts = np.zeros(M.N_AXES, dtype=np.int64)
+        self._dwrap = np.zeros(M.N_AXES, dtype=np.int64)
+        self._have_counts = False
+        self._permille = np.zeros(M.N_AXES, dtype=np.int64)
+        self._last_hb_ns = None
+        self._node_nmt = None
+        self.tpdo_back_ns = np.zeros(16384, dtype=np.int64)  # SYNC sent to its last TPDO received (ring, diagnostics)
+        self.counters = {"syncs": 0, "fallback_syncs": 0, "sets": 0, "stale_reads": 0, "errors": 0}
+        self._truth = RingTruth(self, self.cfg.truth_ring) if self.cfg.truth_ring else None
+        clip_to_permille(np.zeros(6), 1.0, 1.0, self._permille)  # compiled (or loaded) now, not in the first tick
+
+    # ================================================================ connection and configuration
+    def _connect(self) -> None:
+        import canopen
+        from canopen.objectdictionary import ODVariable, ObjectDictionary
+
+        cfg = self.cfg
+        bus = open_bus(cfg.transport)
+        net = canopen.Network(bus)
+        net.connect()
+        try:
+            from .eds import EDS_PATH
+
+            node = net.add_node(cfg.node_id, str(cfg.eds or EDS_PATH))
+            od = ObjectDictionary()
+            for index, name, dtype, default in ((0x1000, "Device type", 0x0007, 0), (0x1001, "Error register", 0x0005, 0),
+                                                (0x1017, "Producer heartbeat time", 0x0006, cfg.heartbeat_ms)):
+                v = ODVariable(name, index, 0)
+                v.data_type, v.access_type, v.default = dtype, "rw", default
+                od.add_object(v)
+            master = net.create_node(cfg.master_id, od)
+            master.nmt.send_command(0x01)  # the master is OPERATIONAL; its heartbeat says so
+            master.nmt.start_heartbeat(cfg.heartbeat_ms)
+            node.nmt.add_heartbeat_callback(self._on_heartbeat)
+            node.emcy.add_callback(self._on_emcy)
+            node.sdo.RESPONSE_TIMEOUT = 0.2
+        except BaseException:
+            net.disconnect()
+            raise
+        import can
+
+        self._net, self._node, self._master = net, node, master
+        self._sync_msg = can.Message(arbitration_id=0x080, data=bytearray(), is_extended_id=False)
+
+    def _sdo_get(self, index: int, sub: int = 0):
+        var = self._node.sdo[index] if sub == 0 and not hasattr(self._node.object_dictionary[index], "subindices") \
+            else self._node.sdo[index][sub]
+        return var, var.raw
+
+    def _ensure(self, index: int, sub: int, value: int, what: str) -> None:
+        """Read ``index:sub``; write ``value`` if it differs; read back and compare."""
+        var, now = self._sdo_get(index, sub)
+        if now != value:
+            var.raw = value
+            now = var.raw
+            if now != value:
+                raise DriveSetupError(f"drive node {self.cfg.node_id}: 0x{index:04X}:{sub} ({what}) reads back "
+                                      f"{now} after writing {value}")
+
+    def _configure_pdo(self, p: M.Pdo):
+        maps = self._node.rpdo if p.direction == "rx" else self._node.tpdo
+        m = maps[p.number]
+        m.read()
+        want = [(i, s, b) for i, s, b in p.objects]
+        have = [(v.index, v.subindex, v.length) for v in m.map]
+        if not (m.enabled and m.cob_id == p.cob_id(self.cfg.node_id) and m.trans_type == p.trans_type and have == want):
+            m.clear()
+            for i, s, b in want:
+                m.add_variable(i, s, b)
+            m.cob_id = p.cob_id(self.cfg.node_id)
+            m.trans_type = p.trans_type
+            m.enabled = True
+            m.save()
+            m.read()
+            have = [(v.index, v.subindex, v.length) for v in m.map]
+            if have != want or m.cob_id != p.cob_id(self.cfg.node_id) or m.trans_type != p.trans_type:
+                raise DriveSetupError(f"drive node {self.cfg.node_id}: {m.name} reads back {have} "
+                                      f"(COB-ID 0x{m.cob_id:X}, type {m.trans_type}) after writing {want}")
+        return m
+
+    def _configure(self) -> None:
+        cfg, node, act_q = self.cfg, self._node, self.metres_per_count
+        node.nmt.state = "PRE-OPERATIONAL"
+        self._ensure(M.HEARTBEAT_PRODUCER, 0, cfg.heartbeat_ms, "producer heartbeat time, ms")
+        self._ensure(M.HEARTBEAT_CONSUMER, 1, cfg.master_id << 16 | cfg.consumer_ms, "consumer heartbeat of the master")
+        self._ensure(M.CYCLE_PERIOD, 0, cfg.period_ns // 1000, "communication cycle period, us")
+        self._ensure(M.SYNC_COB_ID, 0, 0x80, "COB-ID SYNC")
+        if M.SIM_CONTROL in node.object_dictionary:
+            self._ensure(M.SIM_CONTROL, M.SIM_SYNC_LOSS_CYCLES, cfg.sync_loss_cycles, "SYNC-loss cycles")
+        rated_mn = int(round(self.rated_force_n * 1000))
+        max_pm = int(round(1000 * self.peak_force_n / self.rated_force_n))
+        decel = int(round(cfg.quick_stop_decel_mps2 / act_q))
+        for a in range(M.N_AXES):
+            ax = lambda base: M.axis_index(base, a)  # noqa: E731
+            self._ensure(ax(M.MODES_OF_OPERATION), 0, M.MODE_CST, f"mode of operation, axis {a + 1}")
+            _, shown = self._sdo_get(ax(M.MODES_DISPLAY))
+            if shown != M.MODE_CST:
+                raise DriveSetupError(f"drive node {cfg.node_id}: axis {a + 1} shows mode {shown} (0x6061), not 10 (CST)")
+            self._ensure(ax(M.RATED_TORQUE), 0, rated_mn, f"rated force (mN), axis {a + 1}")
+            self._ensure(ax(M.MAX_TORQUE), 0, max_pm, f"max torque (per mille), axis {a + 1}")
+            self._ensure(ax(M.QUICK_STOP_OPTION), 0, M.QUICK_STOP_RAMP_THEN_DISABLED, f"quick stop option, axis {a + 1}")
+            self._ensure(ax(M.QUICK_STOP_DECELERATION), 0, decel, f"quick stop deceleration, axis {a + 1}")
+            self._ensure(ax(M.ABORT_CONNECTION_OPTION), 0, M.ABORT_FAULT, f"abort connection option, axis {a + 1}")
+        maps = {p: self._configure_pdo(p) for p in M.PACKED_LAYOUT}
+        net = self._net
+        self._rpdo_msgs, self._rpdo_structs = {}, {}
+        import can
+
+        for p, m in maps.items():
+            if p.direction == "rx":
+                try:
+                    net.unsubscribe(m.cob_id, m.on_message)  # our own RPDOs come back on a multicast bus
+                except (KeyError, ValueError):
+                    pass
+                self._rpdo_msgs[p.number] = can.Message(arbitration_id=m.cob_id, data=m.data, is_extended_id=False)
+                self._rpdo_structs[p.number] = (pdo_struct(m), m.data)
+            else:
+                m.callbacks = [self._on_positions(p.number - 1, pdo_struct(m)) if p.cyclic else self._on_statuswords(p, pdo_struct(m))]
+        # the current statuswords, by SDO (the TPDOs of type 0 only come on change)
+        for a in range(M.N_AXES):
+            _, sw = self._sdo_get(M.axis_index(M.STATUSWORD, a))
+            self._axis_state[a] = X.decode_statusword(sw) or S.NOT_READY_TO_SWITCH_ON
+        self._state = X.least_enabled(self._axis_state)
+        node.nmt.state = "OPERATIONAL"
+        self._operational = True
+
+    # ================================================================ notifier-thread callbacks
+    def _on_positions(self, k: int, st: struct.Struct):
+        def cb(m):
+            seq = self._sync_seq
+            a, b = st.unpack_from(m.data)
+            self._pend[2 * k] = a
+            self._pend[2 * k + 1] = b
+            self._tp_seq[k] = seq
+            if k == 2 and self._tp_seq[0] == seq and self._tp_seq[1] == seq:
+                self._done[seq & 1] = self._pend
+                self._done_seq = seq
+                n = self.counters["sets"]
+                self.tpdo_back_ns[n % len(self.tpdo_back_ns)] = time.monotonic_ns() - self._sync_t[seq % _SYNC_RING]
+                self.counters["sets"] = n + 1
+        return cb
+
+    def _on_statuswords(self, p: M.Pdo, st: struct.Struct):
+        axes = [(i - 0x6000) // M.AXIS_OFFSET for i, _, _ in p.objects]
+
+        def cb(m):
+            for a, sw in zip(axes, st.unpack_from(m.data)):
+                self._axis_state[a] = X.decode_statusword(sw) or S.NOT_READY_TO_SWITCH_ON
+            self._state = X.least_enabled(self._axis_state)
+        return cb
+
+    def _on_emcy(self, entry) -> None:
+        if entry.code & 0xFF00 == 0:
+            return  # error reset: the latched code is cleared by a successful FAULT_RESET
+        self.emcy_log.append((time.monotonic_ns(), int(entry.code), int(entry.register)))
+        if self._fault_code == FaultCode.NONE:
+            self._fault_code = X.fault_from_code(entry.code)
+
+    def _on_heartbeat(self, state: int) -> None:
+        self._last_hb_ns = time.monotonic_ns()
+        self._node_nmt = state
+
+    # ================================================================ the contract
+    def open(self, now_ns: int) -> Status:
+        """Connect (first time), configure by SDO (verified), NMT operational, first sample; SWITCH_ON_DISABLED."""
+        try:
+            if self._net is None:
+                self._connect()
+            elif self._operational and self.state not in (S.SWITCH_ON_DISABLED, S.FAULT, S.FAULT_REACTION_ACTIVE):
+                self._send_controlword(X.controlword(C.DISABLE_VOLTAGE))
+                self._wait_for((S.SWITCH_ON_DISABLED,))
+            self._operational = False
+            self._configure()
+        except TransportSetupError:
+            raise
+        except DriveSetupError:
+            self._disconnect()
+            raise
+        except Exception as e:  # noqa: BLE001 -- canopen's SDO, NMT and bus errors, as one line
+            self._disconnect()
+            raise DriveSetupError(f"drive node {self.cfg.node_id} on {self.cfg.transport.describe()} did not "
+                                  f"configure: {type(e).__name__}: {e}") from None
+        self._comm_lost = False
+        self._last_hb_ns = time.monotonic_ns()  # the consumer starts now (its first heartbeat is due within one period)
+        self._sync_deadline = -1
+        self._returned_seq = self._done_seq
+        self._have_counts = False
+        if self.state not in (S.SWITCH_ON_DISABLED, S.FAULT, S.FAULT_REACTION_ACTIVE):
+            self._send_controlword(X.controlword(C.DISABLE_VOLTAGE))
+            self._wait_for((S.SWITCH_ON_DISABLED,))
+        self._cw = X.controlword(C.DISABLE_VOLTAGE)
+        if self.state == S.SWITCH_ON_DISABLED:
+            self._fault_code = FaultCode.NONE
+        # the first sample, so that the read after open has one
+        self._send_sync(time.monotonic_ns())
+        deadline = time.monotonic_ns() + 2_000_000_000
+        while self._done_seq < self._sync_seq and time.monotonic_ns() < deadline:
+            time.sleep(0.0002)
+        if self._done_seq < self._sync_seq:
+            raise DriveSetupError(f"drive node {self.cfg.node_id}: no TPDOs within 2 s of a SYNC after configuring")
+        return Status(_STATE_BITS[self.state])
+
+    def _disconnect(self) -> None:
+        net, self._net, self._node, self._master = self._net, None, None, None
+        self._operational = False
+        if net is None:
+            return
+        try:
+            for n in list(net.nodes.values()):
+                if hasattr(n.nmt, "stop_heartbeat"):
+                    n.nmt.stop_heartbeat()
+            net.disconnect()
+        except Exception:  # noqa: BLE001 -- closing a broken bus must not raise
+            try:
+                net.bus.shutdown()
+            except Exception:  # noqa: BLE001
+                pass
+
+    def close(self, now_ns: int) -> None:
+        """Disable (brakes on), NMT pre-operational (so that the node does not react to the master leaving), release."""
+        if self._net is None:
+            return
+        try:
+            if self._operational and not self._comm_lost and self.state not in (
+                    S.SWITCH_ON_DISABLED, S.FAULT, S.FAULT_REACTION_ACTIVE, S.NOT_READY_TO_SWITCH_ON):
+                self._send_controlword(X.controlword(C.DISABLE_VOLTAGE))
+                self._wait_for((S.SWITCH_ON_DISABLED,))
+            if self._node is not None:
+                self._node.nmt.state = "PRE-OPERATIONAL"
+        except Exception:  # noqa: BLE001
+            self.counters["errors"] += 1
+        finally:
+            self._disconnect()
+
+    def _send_sync(self, t_ns: int) -> None:
+        seq = self._sync_seq + 1
+        self._sync_t[seq % _SYNC_RING] = t_ns
+        self._sync_seq = seq
+        with self._net.send_lock:
+            self._net.bus.send(self._sync_msg)
+        self.counters["syncs"] += 1
+
+    def prepare(self, sample_ns: int) -> None:
+        """Send the SYNC of the sample at ``sample_ns`` now (once per deadline; never two within a quarter period)."""
+        try:
+            if not self._operational or sample_ns <= self._sync_deadline:
+                return
+            now = time.monotonic_ns()
+            if now - self._sync_t[self._sync_seq % _SYNC_RING] < self.period_ns // 4:
+                return
+            self._sync_deadline = sample_ns
+            self._send_sync(now)
+        except Exception:  # noqa: BLE001 -- never raise in the loop
+            self.counters["errors"] += 1
+
+    def read(self, now_ns: int, sample: EncoderSample) -> int:
+        try:
+            if not self._operational:
+                return _STALE | _COMM | _STATE_BITS[self.state]
+            mono = time.monotonic_ns()
+            if not self._comm_lost and self._last_hb_ns is not None and \
+                    mono - self._last_hb_ns > self.cfg.consumer_ms * 1_000_000:
+                self._comm_lost = True
+                self.heartbeat_lost += 1
+                if self._fault_code == FaultCode.NONE:
+                    self._fault_code = FaultCode.COMMUNICATION
+            st = _STATE_BITS[self.state] | (_COMM | _FAULT if self._comm_lost else 0)
+            seq = self._done_seq
+            if seq <= self._returned_seq:
+                st |= _STALE
+                self.counters["stale_reads"] += 1
+            else:
+                raw = self._raw
+                raw[:] = self._done[seq & 1]
+                if self._done_seq != seq:  # a newer set landed while copying: take that one
+                    seq = self._done_seq
+                    raw[:] = self._done[seq & 1]
+                if self._have_counts:
+                    d = self._dwrap
+                    np.subtract(raw, self._last_raw, out=d)
+                    np.add(d, 0x80000000, out=d)
+                    np.remainder(d, 0x100000000, out=d)
+                    np.subtract(d, 0x80000000, out=d)
+                    np.add(self._counts, d, out=self._counts)
+                else:
+                    self._counts[:] = raw
+                    self._have_counts = True
+                self._last_raw[:] = raw
+                sample.counts[:] = self._counts
+                np.multiply(self._counts, self.metres_per_count, out=sample.position_m)
+                sample.position_m += self.counts_offset_m
+                t = int(self._sync_t[seq % _SYNC_RING])
+                sample.sample_time_ns = t
+                self.last_sample_sync_ns = t
+                self._returned_seq = seq
+            if self._sync_seq == self._seq_at_last_read:  # no SYNC since the last read: send one for the next
+                if mono - self._sync_t[self._sync_seq % _SYNC_RING] >= self.period_ns // 4:
+                    self._send_sync(mono)
+                    self.counters["fallback_syncs"] += 1
+            self._seq_at_last_read = self._sync_seq
+            return st
+        except Exception:  # noqa: BLE001
+            self.counters["errors"] += 1
+            return _STALE | _COMM
+
+    def write(self, force_n: np.ndarray, now_ns: int) -> int:
+        try:
+            st = _STATE_BITS[self.state]
+            if self.state != S.OPERATION_ENABLED or self._comm_lost or not self._operational:
+                return st | _NOT_ENABLED
+            if not isinstance(force_n, np.ndarray) or force_n.shape != (6,) or force_n.dtype != np.float64:
+                return st | _BAD
+            pm = self._permille
+            r = clip_to_permille(force_n, self.peak_force_n, self._per_newton, pm)
+            if r < 0:
+                return st | _NON_FINITE
+            s1, d1 = self._rpdo_structs[1]
+            s2, d2 = self._rpdo_structs[2]
+            s1.pack_into(d1, 0, int(pm[0]), int(pm[1]), int(pm[2]))
+            s2.pack_into(d2, 0, int(pm[3]), int(pm[4]), int(pm[5]))
+            net = self._net
+            with net.send_lock:
+                net.bus.send(self._rpdo_msgs[1])
+                net.bus.send(self._rpdo_msgs[2])
+            return st | _LIMITED if r else st
+        except Exception:  # noqa: BLE001
+            self.counters["errors"] += 1
+            return _COMM | _STATE_BITS[self.state]
+
+    # ------------------------------------------------------------------ the state machine
+    def _send_controlword(self, cw: int) -> None:
+        self._cw = cw
+        for p in M.pdos(direction="rx", cyclic=False):
+            m = self._node.rpdo[p.number]
+            for v in m.map:
+                v.raw = cw
+            m.transmit()
+
+    def _wait_for(self, targets, timeout_ms: int | None = None) -> bool:
+        """Cycle SYNCs until the statuswords show one of ``targets`` (bounded); True when they do."""
+        timeout = (timeout_ms or self.cfg.command_timeout_ms) * 1_000_000
+        t0 = time.monotonic_ns()
+        next_sync = t0
+        while True:
+            now = time.monotonic_ns()
+            if self._state in targets:
+                return True
+            if now - t0 > timeout:
+                return False
+            if now >= next_sync:
+                self._send_sync(now)
+                next_sync = now + self.period_ns
+            time.sleep(0.0001)
+
+    def command(self, cmd: DriveCommand, now_ns: int) -> Status:
+        try:
+            cmd = DriveCommand(cmd)
+        except ValueError:
+            return Status(_REFUSED | _STATE_BITS[self.state])
+        if not self._operational:
+            return Status(_REFUSED | _COMM)
+        if self._comm_lost:
+            fresh = self._last_hb_ns is not None and \
+                time.monotonic_ns() - self._last_hb_ns < self.cfg.consumer_ms * 1_000_000
+            if cmd != C.FAULT_RESET or not fresh:
+                return Status(_REFUSED | _FAULT | _COMM)
+            self._comm_lost = False  # the node answers again: clear our side, then reset the node's fault
+            if self._state != S.FAULT:
+                self._fault_code = FaultCode.NONE
+                return Status(_STATE_BITS[self.state])
+        shadow = Cia402StateMachine()
+        shadow.state = self._state
+        if shadow.apply(cmd) & Status.REFUSED:
+            return Status(_REFUSED | _STATE_BITS[self.state])
+        target = shadow.state
+        try:
+            self._send_controlword(X.controlword(cmd))
+            if target == self._state and cmd != C.FAULT_RESET:
+                return Status(_STATE_BITS[self.state])
+            targets = (S.QUICK_STOP_ACTIVE, S.SWITCH_ON_DISABLED) if cmd == C.QUICK_STOP else (target,)
+            ok = self._wait_for(targets)
+            if cmd == C.FAULT_RESET:
+                self._send_controlword(0x0000)  # bit 7 low again: the next reset is a new rising edge
+                if ok:
+                    self._fault_code = FaultCode.NONE
+            if not ok:
+                return Status(_COMM | _STATE_BITS[self.state] | (_REFUSED if self._state != target else 0))
+            return Status(_STATE_BITS[self.state])
+        except Exception:  # noqa: BLE001
+            self.counters["errors"] += 1
+            return Status(_COMM | _STATE_BITS[self.state])
+
+    @property
+    def state(self) -> DriveState:
+        return S.FAULT if self._comm_lost else self._state
+
+    @property
+    def fault_code(self) -> FaultCode:
+        if self._fault_code != FaultCode.NONE:
+            return self._fault_code
+        return FaultCode.INTERNAL if self.state in (S.FAULT, S.FAULT_REACTION_ACTIVE) else FaultCode.NONE
+
+    def truth(self) -> PlantTruth | None:
+        return self._truth
+
+    # ------------------------------------------------------------------ tools and tests
+    def sdo_write(self, index: int, subindex: int, value: int) -> None:
+        """Write an object of the device by SDO (commissioning tools; the simulated node's test port 0x2000)."""
+        od = self._node.object_dictionary[index]
+        var = self._node.sdo[index] if not hasattr(od, "subindices") else self._node.sdo[index][subindex]
+        var.raw = value
+
+    def sdo_read(self, index: int, subindex: int = 0):
+        return self._sdo_get(index, subindex)[1]
+
+
+def make_drive(request: DriveRequest) -> Cia402CanopenDrive:
+    """``--drive servo_loop.fieldbus.canopen_drive:make_drive``: the master alone, for a drive already on the bus."""
+    return Cia402CanopenDrive(request.params, CanopenDriveConfig.from_options(
+        dict(request.options), period_ns=request.period_ns, run_dir=request.run_dir))
