@@ -33,7 +33,7 @@ import threading
 import time
 from pathlib import Path
 
-from servo_loop.clock import RealClock
+from servo_loop.clock import DEFAULT_SPIN_US, RealClock
 from servo_loop.drive import PREPARE_MARGIN_NS
 from servo_loop.fieldbus import mapping as M
 from servo_loop.fieldbus import transport as T
@@ -42,6 +42,10 @@ from servo_loop.fieldbus.truth_ring import FILE_NAME as RING_FILE
 from spm_model import default_params
 
 NS_PREFIX = "spmcan-"
+# SCHED_FIFO priority of the conformance rig's node and of the master's receive thread: both block between
+# frames. This VM is shared (load averages of 2-5 on 2 cores were seen while measuring); at normal priority
+# the node's SYNC waited 3 ms p50 for a CPU and most reads were stale. 0 turns it off.
+RT_PRIORITY = int(os.environ.get("SPM_CANOPEN_RT_PRIORITY", "20"))
 
 
 def remove_stale_namespaces() -> None:
@@ -56,9 +60,14 @@ def remove_stale_namespaces() -> None:
 
 
 class Rig:
-    """A CAN namespace of its own and a drive node process on it; ``close()`` leaves nothing behind."""
+    """A CAN namespace of its own and a drive node process on it; ``close()`` leaves nothing behind.
 
-    def __init__(self, node_id: int = 2, run_dir: str | None = None, extra_args: tuple = ()):
+    The plant has no disturbance unless asked (the conformance suite expects the static load to
+    hold the platform still).
+    """
+
+    def __init__(self, node_id: int = 2, run_dir: str | None = None, disturbance: str = "none",
+                 rt_priority: int = 0, extra_args: tuple = ()):
         remove_stale_namespaces()
         self.netns = f"{NS_PREFIX}{os.getpid()}-{secrets.token_hex(2)}"
         self.spec = T.TransportSpec(netns=self.netns, port=40000 + secrets.randbelow(20000))
@@ -76,7 +85,7 @@ class Rig:
             opts = self.spec.to_options()
             argv = [sys.executable, "-m", "hil.drive_node", "--interface", opts["interface"], "--channel",
                     opts["channel"], "--netns", opts["netns"], "--port", opts["port"], "--node-id", str(node_id), "--run-dir", str(run_dir),
-                    "--control", *extra_args]
+                    "--disturbance", disturbance, "--rt-priority", str(rt_priority), "--control", *extra_args]
             env = {**os.environ, "PYTHONPATH": os.pathsep.join(
                 [str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")])}
             self.proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env,
@@ -137,7 +146,7 @@ class Rig:
 class PreparingClock(RealClock):
     """The real clock, naming each deadline to the drive while waiting for it, as ``ServoLoop`` does."""
 
-    def __init__(self, drive, spin_us: float = 300.0):
+    def __init__(self, drive, spin_us: float = DEFAULT_SPIN_US):
         super().__init__(spin_us=spin_us)
         self.drive = drive
 
@@ -153,7 +162,7 @@ _RIG: Rig | None = None
 def shared_rig() -> Rig:
     global _RIG
     if _RIG is None:
-        _RIG = Rig()
+        _RIG = Rig(rt_priority=RT_PRIORITY)
         atexit.register(_close_shared)
     return _RIG
 
@@ -172,7 +181,7 @@ def conformance_node():
     rig = shared_rig()
     rig.reset()
     cfg = CanopenDriveConfig(transport=rig.spec, node_id=rig.node_id, heartbeat_misses=50, sync_loss_cycles=500,
-                             truth_ring=rig.ring)
+                             truth_ring=rig.ring, rx_priority=RT_PRIORITY)
     drive = Cia402CanopenDrive(default_params(), cfg)
 
     def inject(now_ns: int) -> None:

@@ -540,6 +540,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--inject-at", default=None, help="raise --inject-code this many seconds after the first SYNC")
     p.add_argument("--inject-code", default="0x8611", help="the EMCY code to inject (default 0x8611 following error)")
     p.add_argument("--duration", default=None, help="stop by itself after this many seconds")
+    p.add_argument("--rt-priority", default="0", help="SCHED_FIFO priority of the node (1..99; 0: normal, default). "
+                   "The loop blocks in select between frames, so it cannot starve the machine")
     p.add_argument("--control", action="store_true", help="read rig commands (reset, quit) on standard input")
 
 
@@ -568,8 +570,13 @@ def config_from_args(a) -> NodeConfig:
                       duration_s=None if a.duration is None else _number("--duration", a.duration))
 
 
-def serve(cfg: NodeConfig) -> int:
+def serve(cfg: NodeConfig, rt_priority: int = 0) -> int:
     """Run a node until SIGTERM/SIGINT, ``quit`` or ``--duration``; prints one JSON ready line first."""
+    if rt_priority:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
+        except OSError as e:
+            raise T.TransportSetupError(f"cannot run the drive node at SCHED_FIFO {rt_priority}: {e.strerror}") from None
     if cfg.run_dir:
         Path(cfg.run_dir).mkdir(parents=True, exist_ok=True)
     bus = T.open_bus(cfg.transport)
@@ -605,7 +612,10 @@ def main(argv=None) -> int:
     add_arguments(p)
     a = p.parse_args(argv)
     try:
-        return serve(config_from_args(a))
+        prio = _number("--rt-priority", a.rt_priority, int)
+        if not 0 <= prio <= 99:
+            raise ParameterError("--rt-priority", a.rt_priority, "must be a SCHED_FIFO priority in [0, 99]")
+        return serve(config_from_args(a), prio)
     except ParameterError as e:
         sys.stderr.write(f"spm drive-node: error: {e}\n")
         return 2

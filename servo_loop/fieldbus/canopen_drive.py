@@ -26,7 +26,9 @@ the mapped code; no heartbeat of the node within ``heartbeat_misses * heartbeat_
 from __future__ import annotations
 
 import math
+import os
 import struct
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Mapping
@@ -53,6 +55,11 @@ _STATE_BITS[S.FAULT] = _STATE_BITS[S.FAULT_REACTION_ACTIVE] = _FAULT
 _STATE_BITS[S.QUICK_STOP_ACTIVE] = int(Status.QUICK_STOP)
 _SYNC_RING = 64
 PRE_OPERATIONAL, OPERATIONAL = 127, 5
+# canopen's receive thread must get the GIL within a fraction of the period of a frame's arrival. CPython
+# hands it over after sys.getswitchinterval() (5 ms by default) when the holder does not release it, and
+# a servo thread spinning on its deadline re-takes it at once after each sched_yield: measured here, TPDO
+# sets then came back 5-10 ms late. 0.1 ms while the drive is open (restored at close).
+GIL_SWITCH_INTERVAL_S = 1e-4
 
 
 class DriveSetupError(RuntimeError):
@@ -94,6 +101,7 @@ class CanopenDriveConfig:
     quick_stop_decel_mps2: float = 8.0
     eds: str | None = None
     truth_ring: str | None = None
+    rx_priority: int = 0  # SCHED_FIFO priority of canopen's receive thread (0: leave it as it is; opt-in)
 
     def __post_init__(self):
         for name, v, lo, hi in (("node_id", self.node_id, 1, 127), ("master_id", self.master_id, 1, 127),
@@ -101,7 +109,8 @@ class CanopenDriveConfig:
                                 ("heartbeat_misses", self.heartbeat_misses, 1, 1000),
                                 ("sync_loss_cycles", self.sync_loss_cycles, 0, 65535),
                                 ("command_timeout_ms", self.command_timeout_ms, 5, 1000),
-                                ("period_ns", self.period_ns, 250_000, 100_000_000)):
+                                ("period_ns", self.period_ns, 250_000, 100_000_000),
+                                ("rx_priority", self.rx_priority, 0, 99)):
             if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
                 raise ParameterError(name, v, f"must be an integer in [{lo}, {hi}]")
         if self.node_id == self.master_id:
@@ -120,7 +129,7 @@ class CanopenDriveConfig:
     @classmethod
     def from_options(cls, options: Mapping[str, str], period_ns: int = 1_000_000, run_dir: str | None = None):
         known = {"interface", "channel", "bitrate", "netns", "port", "node_id", "master_id", "heartbeat_ms",
-                 "heartbeat_misses", "sync_loss_cycles", "command_timeout_ms", "eds", "truth_ring"}
+                 "heartbeat_misses", "sync_loss_cycles", "command_timeout_ms", "eds", "truth_ring", "rx_priority"}
         unknown = sorted(set(options) - known)
         if unknown:
             raise ParameterError("--drive-option", unknown[0], f"is not an option of the canopen drive; allowed: "
@@ -138,6 +147,7 @@ class CanopenDriveConfig:
                    heartbeat_misses=_int(options, "heartbeat_misses", 3, 1, 1000),
                    sync_loss_cycles=_int(options, "sync_loss_cycles", 250, 0, 65535),
                    command_timeout_ms=_int(options, "command_timeout_ms", 50, 5, 1000, "ms"),
+                   rx_priority=_int(options, "rx_priority", 0, 0, 99),
                    period_ns=period_ns, eds=options.get("eds"), truth_ring=ring)
 
 
@@ -262,6 +272,7 @@ class Cia402CanopenDrive(Drive):
             master.nmt.send_command(0x01)  # the master is OPERATIONAL; its heartbeat says so
             master.nmt.start_heartbeat(cfg.heartbeat_ms)
             node.nmt.add_heartbeat_callback(self._on_heartbeat)
+            self._rx_priority_applied = None
             node.emcy.add_callback(self._on_emcy)
             node.sdo.RESPONSE_TIMEOUT = 0.2
         except BaseException:
@@ -389,6 +400,14 @@ class Cia402CanopenDrive(Drive):
     def _on_heartbeat(self, state: int) -> None:
         self._last_hb_ns = time.monotonic_ns()
         self._node_nmt = state
+        if self.cfg.rx_priority and self._rx_priority_applied is None:
+            # this runs on canopen's receive thread: raise that thread (only) to SCHED_FIFO; it blocks in
+            # select between frames, so it cannot starve the machine
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.cfg.rx_priority))
+                self._rx_priority_applied = True
+            except (OSError, AttributeError):
+                self._rx_priority_applied = False
 
     # ================================================================ the contract
     def open(self, now_ns: int) -> Status:
@@ -396,6 +415,8 @@ class Cia402CanopenDrive(Drive):
         try:
             if self._net is None:
                 self._connect()
+                self._switch_interval = sys.getswitchinterval()
+                sys.setswitchinterval(min(self._switch_interval, GIL_SWITCH_INTERVAL_S))
             elif self._operational and self.state not in (S.SWITCH_ON_DISABLED, S.FAULT, S.FAULT_REACTION_ACTIVE):
                 self._send_controlword(X.controlword(C.DISABLE_VOLTAGE))
                 self._wait_for((S.SWITCH_ON_DISABLED,))
@@ -433,6 +454,9 @@ class Cia402CanopenDrive(Drive):
     def _disconnect(self) -> None:
         net, self._net, self._node, self._master = self._net, None, None, None
         self._operational = False
+        if getattr(self, "_switch_interval", None) is not None:
+            sys.setswitchinterval(self._switch_interval)
+            self._switch_interval = None
         if net is None:
             return
         try:
