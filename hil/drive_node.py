@@ -88,6 +88,8 @@ class NodeConfig:
             raise ParameterError("--inject-at", self.inject_at_s, "must be seconds in [0, 86400]")
         if self.duration_s is not None and not (0 < self.duration_s <= 86400):
             raise ParameterError("--duration", self.duration_s, "must be seconds in (0, 86400]")
+        if not (-0.5 <= self.payload_error <= 1.0):
+            raise ParameterError("--payload-error", self.payload_error, "must be a fraction in [-0.5, 1.0]")
         disturbance_from_option(self.disturbance)  # validates
         PlantConfig(payload_error=self.payload_error, amplifier_tau_s=self.amplifier_tau_s)
 
@@ -562,11 +564,14 @@ def config_from_args(a) -> NodeConfig:
         from servo_loop.run_setup import check_dir_option
 
         check_dir_option("--run-dir", a.run_dir)
+    code = _number("--inject-code", a.inject_code, int)
+    if not 0x1000 <= code <= 0xFFFF:
+        raise ParameterError("--inject-code", a.inject_code, "must be an EMCY error code in [0x1000, 0xFFFF]")
     return NodeConfig(transport=T.TransportSpec.from_options(opts), node_id=_number("--node-id", a.node_id, int),
                       run_dir=a.run_dir, disturbance=a.disturbance,
                       payload_error=_number("--payload-error", a.payload_error),
                       inject_at_s=None if a.inject_at is None else _number("--inject-at", a.inject_at),
-                      inject_code=_number("--inject-code", a.inject_code, int), control=a.control,
+                      inject_code=code, control=a.control,
                       duration_s=None if a.duration is None else _number("--duration", a.duration))
 
 

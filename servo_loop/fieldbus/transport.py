@@ -107,7 +107,7 @@ class TransportSpec:
             raise ParameterError("channel", self.channel, "must be an IPv4 multicast group (224.0.0.0/4) for "
                                                           f"udp_multicast (e.g. {DEFAULT_GROUP})")
         if self.netns is None:
-            raise ParameterError("netns", self.netns, "udp_multicast needs the project's own network namespace "
+            raise ParameterError("netns", "none", "udp_multicast needs the project's own network namespace "
                                                       f"(e.g. {DEFAULT_NETNS}): its traffic never leaves it")
         if isinstance(self.port, bool) or not (isinstance(self.port, int) and 1024 <= self.port <= 65535):
             raise ParameterError("port", self.port, "must be a UDP port in [1024, 65535]")

@@ -1,7 +1,7 @@
 """Subcommands of ``spm``; each module defines command objects with ``name``, ``help``,
 ``add_arguments(parser)`` and ``run(args) -> exit code``."""
 
-from . import bench, demo, model_cmds, report_cmd, sim_cmd, sweep_cmd, system_cmds
+from . import bench, demo, drive_cmds, model_cmds, report_cmd, sim_cmd, sweep_cmd, system_cmds
 
 ALL = [
     *model_cmds.COMMANDS,
@@ -11,4 +11,5 @@ ALL = [
     *bench.COMMANDS,
     *demo.COMMANDS,
     *report_cmd.COMMANDS,
+    *drive_cmds.COMMANDS,
 ]
