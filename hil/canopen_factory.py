@@ -6,7 +6,7 @@
 ``conformance_node()`` is the ``SPM_DRIVE_FACTORY`` entry::
 
     SPM_DRIVE_FACTORY=hil.canopen_factory:conformance_node .venv/bin/python -m pytest \\
-        tests/test_drive_conformance.py -k conformance_node
+        tests/unit/test_drive_conformance.py -k conformance_node
 
 It shares one rig per process (started on first use, stopped at exit) and returns a new,
 unopened :class:`servo_loop.fieldbus.canopen_drive.Cia402CanopenDrive` on the real clock. The
@@ -22,6 +22,7 @@ against the defaults (3 x 10 ms, 250 cycles) a run uses. A stall still makes a r
 from __future__ import annotations
 
 import atexit
+import dataclasses
 import json
 import os
 import secrets
@@ -30,11 +31,8 @@ import subprocess
 import sys
 import tempfile
 import threading
-import time
 from pathlib import Path
 
-from servo_loop.clock import DEFAULT_SPIN_US, RealClock
-from servo_loop.drive import PREPARE_MARGIN_NS
 from servo_loop.fieldbus import mapping as M
 from servo_loop.fieldbus import transport as T
 from servo_loop.fieldbus.canopen_drive import CanopenDriveConfig, Cia402CanopenDrive
@@ -143,26 +141,14 @@ class Rig:
             self._tmp = None
 
 
-class PreparingClock(RealClock):
-    """The real clock, naming each deadline to the drive while waiting for it, as ``ServoLoop`` does."""
-
-    def __init__(self, drive, spin_us: float = DEFAULT_SPIN_US):
-        super().__init__(spin_us=spin_us)
-        self.drive = drive
-
-    def sleep_until(self, deadline_ns: int) -> int:
-        if deadline_ns - self.now_ns() > PREPARE_MARGIN_NS:
-            self.drive.prepare(deadline_ns)
-        return super().sleep_until(deadline_ns)
-
-
 _RIG: Rig | None = None
 
 
-def shared_rig() -> Rig:
+def shared_rig(node_id: int = 2, rt_priority: int = RT_PRIORITY) -> Rig:
+    """The process's one conformance rig (started on first use, stopped at exit)."""
     global _RIG
     if _RIG is None:
-        _RIG = Rig(rt_priority=RT_PRIORITY)
+        _RIG = Rig(node_id=node_id, rt_priority=rt_priority)
         atexit.register(_close_shared)
     return _RIG
 
@@ -174,18 +160,36 @@ def _close_shared() -> None:
         rig.close()
 
 
-def conformance_node():
-    """``SPM_DRIVE_FACTORY`` entry: a fresh rig and a new, unopened CANopen master drive on it."""
-    from drive_conformance import DriveUnderTest  # tests/ is on sys.path under pytest
+#: What the conformance rig sets unless the options say otherwise: this VM's stalls (20-300 ms) must not
+#: look like a lost node or master to the suite's checks, which are about the contract, not the VM.
+RIG_DEFAULTS = {"heartbeat_misses": "50", "sync_loss_cycles": "500"}
+#: Options naming a bus: with any of them the check runs against the device already on that bus (no rig).
+BUS_OPTIONS = ("interface", "channel", "netns", "port")
 
-    rig = shared_rig()
-    rig.reset()
-    cfg = CanopenDriveConfig(transport=rig.spec, node_id=rig.node_id, heartbeat_misses=50, sync_loss_cycles=500,
-                             truth_ring=rig.ring, rx_priority=RT_PRIORITY)
+
+def conformance_node(options: dict | None = None):
+    """``SPM_DRIVE_FACTORY`` entry: a fresh rig and a new, unopened CANopen master drive on it.
+
+    ``options``: ``--drive-option`` settings of the master (``spm drive-check --drive canopen``);
+    with a bus among them (:data:`BUS_OPTIONS`, e.g. ``interface=socketcan channel=can0``) the
+    master is checked against the device on that bus, without a rig (and without the fault
+    tests, which need the simulated node's test port).
+    """
+    from .conformance import DriveUnderTest, PreparingClock
+
+    opts = {**RIG_DEFAULTS, "rx_priority": str(RT_PRIORITY), **dict(options or {})}
+    own_bus = any(k in opts for k in BUS_OPTIONS)
+    cfg = CanopenDriveConfig.from_options(opts)
+    if not own_bus:
+        rig = shared_rig(cfg.node_id, int(opts.get("node_rt_priority", RT_PRIORITY)))
+        rig.reset()
+        cfg = dataclasses.replace(cfg, transport=rig.spec, truth_ring=rig.ring)
     drive = Cia402CanopenDrive(default_params(), cfg)
 
-    def inject(now_ns: int) -> None:
+    def inject_following_error(now_ns: int) -> None:
         drive.sdo_write(M.SIM_CONTROL, M.SIM_INJECT_CODE, 0x8611)  # a following error, raised at the next SYNC
+
+    inject = None if own_bus else inject_following_error
 
     return DriveUnderTest(drive=drive, clock=PreparingClock(drive), inject_fault=inject, still_tolerance_counts=1,
                           max_sample_age_ns=2 * cfg.period_ns)

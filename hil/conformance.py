@@ -183,6 +183,88 @@ class _CallableClock:
                 time.sleep((deadline_ns - now - 200_000) * 1e-9)
 
 
+class PreparingClock:
+    """The real clock (``servo_loop.clock.RealClock``) naming each deadline to the drive while it waits for it.
+
+    ``ServoLoop`` calls ``Drive.prepare(deadline)`` before it waits for a deadline more than
+    ``PREPARE_MARGIN_NS`` away; a drive that does its sample's work there (a fieldbus drive
+    sending its SYNC) is checked on this clock as the servo runs it.
+    """
+
+    def __init__(self, drive: Drive, spin_us: float | None = None):
+        from servo_loop.clock import DEFAULT_SPIN_US, RealClock
+
+        self._clock = RealClock(spin_us=DEFAULT_SPIN_US if spin_us is None else spin_us)
+        self.drive = drive
+        self.realtime = True
+
+    def now_ns(self) -> int:
+        return self._clock.now_ns()
+
+    def write_time_ns(self, k: int, wake_ns: int) -> int:
+        return self._clock.write_time_ns(k, wake_ns)
+
+    def sleep_until(self, deadline_ns: int) -> int:
+        from servo_loop.drive import PREPARE_MARGIN_NS
+
+        if deadline_ns - self._clock.now_ns() > PREPARE_MARGIN_NS:
+            self.drive.prepare(deadline_ns)
+        return self._clock.sleep_until(deadline_ns)
+
+
+def request_factory(make: Callable[..., Any], options: Mapping[str, str] | None = None,
+                    max_sample_age_ns: int = 0, run_dir: str | None = None) -> Callable[[], DriveUnderTest]:
+    """A conformance factory from a servo drive factory ``make(request: DriveRequest) -> Drive``.
+
+    Each drive is made for the default platform on the real clock (``PreparingClock``), with
+    ``options`` as its ``--drive-option`` settings; ``max_sample_age_ns`` is how old its
+    sample may be when read (0: latched at the read).
+    """
+    from servo_loop.drive import DriveRequest
+
+    def factory() -> DriveUnderTest:
+        drive = make(DriveRequest(params=default_params(), disturbance="none", realtime=True, run_dir=run_dir,
+                                  options=dict(options or {})))
+        if not isinstance(drive, Drive):
+            raise ConformanceConfigError(f"{make!r} returned {type(drive).__name__}, not a servo_loop.drive.Drive")
+        return DriveUnderTest(drive=drive, clock=PreparingClock(drive), max_sample_age_ns=max_sample_age_ns)
+
+    factory.conformance_name = getattr(make, "__name__", "drive")
+    return factory
+
+
+def conformance_fixtures(specs: list[FactorySpec]):
+    """The ``dut_spec``, ``make_dut`` and ``dut`` fixtures of the suite over ``specs`` (``spm drive-check``).
+
+    The same fixtures as ``tests/unit/test_drive_conformance.py``'s; a module that assigns them
+    and subclasses :class:`DriveConformance` is a conformance test module.
+    """
+
+    @pytest.fixture(params=specs, ids=[s.name for s in specs])
+    def dut_spec(request):
+        return request.param
+
+    @pytest.fixture
+    def make_dut(dut_spec, request):
+        apply_known_deviations(request, dut_spec)
+        made: list[Harness] = []
+
+        def make() -> Harness:
+            h = Harness(as_drive_under_test(call_factory(dut_spec.make)))
+            made.append(h)
+            return h
+
+        yield make
+        for h in made:
+            h.close()
+
+    @pytest.fixture
+    def dut(make_dut) -> "Harness":
+        return make_dut()
+
+    return dut_spec, make_dut, dut
+
+
 # ====================================================================== the registry
 def simulated_drive() -> DriveUnderTest:
     """The built-in factory: :class:`hil.sim_drive.SimulatedDrive` over a default plant, virtual time."""
@@ -872,6 +954,6 @@ def _put(f: np.ndarray, j: int, v: float) -> np.ndarray:
 __all__ = [
     "BUILTIN_FACTORIES", "COMMAND_REACHABLE_STATES", "ConformanceConfigError", "DriveConformance", "DriveUnderTest",
     "ENV_VAR", "EXPECTED_TRANSITIONS", "FactorySpec", "Harness", "SIMULATED_KNOWN_DEVIATIONS", "all_factories",
-    "apply_known_deviations", "as_drive_under_test", "call_factory", "case_key", "factories_from_env", "register_factory",
-    "simulated_drive",
+    "apply_known_deviations", "as_drive_under_test", "call_factory", "case_key", "conformance_fixtures",
+    "factories_from_env", "PreparingClock", "register_factory", "request_factory", "simulated_drive",
 ]

@@ -48,15 +48,18 @@ from servo_loop.fieldbus import transport as T
 from servo_loop.fieldbus.eds import EDS_PATH
 from servo_loop.fieldbus.pdo_struct import pdo_struct
 from servo_loop.fieldbus.truth_ring import FILE_NAME as RING_FILE, ROW as RING_ROW, TruthRingWriter
-from spm_model import ParameterError, default_params
+from spm_model import OptionError, SetupError, ValidationError, default_params
 
 from .disturbance import disturbance_from_option
+from .drive_node_cli import add_arguments
 from .plant import Plant, PlantConfig
 from .sim_drive import SimulatedDrive
 
 S, C = DriveState, DriveCommand
 OPERATIONAL, PRE_OPERATIONAL = 5, 127
 PLANT_LEAD_NS = 500_000  # keep the plant integrated to within this of now between SYNCs
+MAX_QUEUE_NS = 100_000_000  # a SYNC's kernel timestamp older than this is not believed (a clock step)
+WATCH_GAP_NS = 5_000_000  # the loop not running this long is a stall of this process: watchdogs pause
 RECV_TIMEOUT_S = 0.0005
 RECORD_COLUMNS = (["sync_count", "t_ns"] + [f"pose_true_{k}" for k in ("x", "y", "z", "alpha", "beta", "gamma")]
                   + [f"l_true{j}" for j in range(1, 7)] + [f"dist_{j}" for j in range(9)]
@@ -78,18 +81,21 @@ class NodeConfig:
     inject_code: int = X.EMCY_FOLLOWING_ERROR
     control: bool = False  # rig commands on standard input (tests)
     duration_s: float | None = None  # stop by itself after this long (None: until SIGTERM or quit)
+    rt_priority: int = 0  # SCHED_FIFO priority of the node's one thread (0: normal)
 
     def __post_init__(self):
         if isinstance(self.node_id, bool) or not (isinstance(self.node_id, int) and 1 <= self.node_id <= 127):
-            raise ParameterError("--node-id", self.node_id, "must be a CANopen node id in [1, 127]")
+            raise OptionError("--node-id", self.node_id, "must be a CANopen node id in [1, 127]")
         if not (isinstance(self.inject_code, int) and 0x1000 <= self.inject_code <= 0xFFFF):
-            raise ParameterError("--inject-code", self.inject_code, "must be an EMCY error code in [0x1000, 0xFFFF]")
+            raise OptionError("--inject-code", self.inject_code, "must be an EMCY error code in [0x1000, 0xFFFF]")
         if self.inject_at_s is not None and not (0 <= self.inject_at_s <= 86400):
-            raise ParameterError("--inject-at", self.inject_at_s, "must be seconds in [0, 86400]")
+            raise OptionError("--inject-at", self.inject_at_s, "must be seconds in [0, 86400]")
         if self.duration_s is not None and not (0 < self.duration_s <= 86400):
-            raise ParameterError("--duration", self.duration_s, "must be seconds in (0, 86400]")
+            raise OptionError("--duration", self.duration_s, "must be seconds in (0, 86400]")
+        if isinstance(self.rt_priority, bool) or not (isinstance(self.rt_priority, int) and 0 <= self.rt_priority <= 99):
+            raise OptionError("--rt-priority", self.rt_priority, "must be a SCHED_FIFO priority in [0, 99] (0: normal)")
         if not (-0.5 <= self.payload_error <= 1.0):
-            raise ParameterError("--payload-error", self.payload_error, "must be a fraction in [-0.5, 1.0]")
+            raise OptionError("--payload-error", self.payload_error, "must be a fraction in [-0.5, 1.0]")
         disturbance_from_option(self.disturbance)  # validates
         PlantConfig(payload_error=self.payload_error, amplifier_tau_s=self.amplifier_tau_s)
 
@@ -179,6 +185,11 @@ class DriveNode:
         self._emcy_override = 0
         self.period_ns = 1_000_000
         self._pdo_ready = False
+        self._last_house_ns = None
+        self._frames: dict[tuple[int, int], int] = {}  # (COB-ID, DLC) -> frames heard since the first SYNC
+        self._reacting = False
+        self._reaction_t = 0
+        self.stalls = 0
         if self._hb_cob is not None:
             self.network.unsubscribe(self._hb_cob, self._on_master_heartbeat)
             self._hb_cob = None
@@ -254,8 +265,10 @@ class DriveNode:
             self._inject_code = int(value)
 
     def _value(self, index: int, subindex: int = 0) -> int:
+        from canopen.objectdictionary import ODVariable
+
         od = self.node.object_dictionary[index]
-        if subindex or not hasattr(od, "decode_raw"):
+        if subindex or not isinstance(od, ODVariable):
             od = od[subindex]
         return od.decode_raw(self.node.get_data(index, subindex))
 
@@ -345,8 +358,16 @@ class DriveNode:
     def _on_sync(self, can_id, data, timestamp):
         if not self._pdo_ready or self.node.nmt._state != OPERATIONAL:
             return
-        t = time.monotonic_ns()
-        self._queue_us = (time.time() - timestamp) * 1e6 if timestamp else np.nan  # the kernel's receipt time
+        # The SYNC's arrival, on this clock: the kernel's receive timestamp (python-can's, on the wall clock),
+        # so that the encoders are latched and the torques applied where a drive's hardware would, at the
+        # frame, not whenever this process got the CPU to handle it (the wait is recorded as queue_us).
+        handled = time.monotonic_ns()
+        wait = int((time.time() - timestamp) * 1e9) if timestamp else 0
+        wait = min(max(wait, 0), MAX_QUEUE_NS)
+        t = handled - wait
+        if self._last_sync_ns is not None and t <= self._last_sync_ns:
+            t = self._last_sync_ns + 1  # in order, whatever the timestamps say
+        self._queue_us = wait * 1e-3 if timestamp else np.nan
         self.sync_count += 1
         self._last_sync_ns = t
         if self._t_first_sync is None:
@@ -430,7 +451,10 @@ class DriveNode:
         """The axes' own reaction to a lost master (0x6007): 1 fault (quick-stop ramp, brakes), 2 disable
         voltage, 3 quick stop, 0 nothing."""
         opt = getattr(self, "_abort_option", M.ABORT_FAULT)
-        self._event("master_lost", why=why, reaction=opt, state=self.sim.state.name)
+        self._event("master_lost", why=why, at_ns=int(t), reaction=opt, state=self.sim.state.name,
+                    brakes=self.sim.brakes_engaged, sync_count=self.sync_count)
+        self._reacting = True
+        self._reaction_t = time.monotonic_ns()
         if opt == 1:
             self._emcy_override = code
             self.sim.fault_reaction(t, FaultCode.COMMUNICATION)
@@ -471,6 +495,21 @@ class DriveNode:
     # ------------------------------------------------------------------ the loop
     def housekeeping(self, now: int) -> None:
         sim = self.sim
+        last, self._last_house_ns = self._last_house_ns, now
+        if last is not None and now - last > WATCH_GAP_NS:
+            # this process did not run (a stall of the machine): the watchdogs' timers stood still meanwhile,
+            # since no SYNC or heartbeat could have been taken in (they wait in the socket, handled next)
+            gap = now - last
+            if self._last_sync_ns is not None:
+                self._last_sync_ns = min(now, self._last_sync_ns + gap)
+            if self._last_hb_ns is not None:
+                self._last_hb_ns = min(now, self._last_hb_ns + gap)
+            self.stalls += 1
+        if self._reacting and sim.brakes_engaged:
+            self._reacting = False
+            self._event("at_rest", state=sim.state.name, brakes=True, sync_count=self.sync_count,
+                        after_ms=round((now - self._reaction_t) * 1e-6, 3),
+                        leg_speed_max_mps=float(np.abs(sim.plant.state[6:12]).max()))
         if self._pdo_ready and self.node.nmt._state == OPERATIONAL:
             if (self._last_sync_ns is not None and self._sync_loss_cycles and not self._sync_lost
                     and now - self._last_sync_ns > self._sync_loss_cycles * self.period_ns):
@@ -502,6 +541,9 @@ class DriveNode:
                 sys.stderr.write(f"spm drive-node: bus error: {e}\n")
                 return 1
             if msg is not None and not msg.is_error_frame and not msg.is_remote_frame:
+                if self._t_first_sync is not None:  # the bus as it carries the run (every frame, the node's too)
+                    key = (msg.arbitration_id, msg.dlc)
+                    self._frames[key] = self._frames.get(key, 0) + 1
                 net.notify(msg.arbitration_id, msg.data, msg.timestamp)
             now = time.monotonic_ns()
             self.housekeeping(now)
@@ -517,10 +559,36 @@ class DriveNode:
                 break
         return 0
 
+    def bus_report(self) -> dict:
+        """The frames this node heard on the bus from its first SYNC on, per cycle, and the load they make.
+
+        On udp_multicast every frame comes back to every socket, the node's own TPDOs too, so this
+        is the whole bus. Bits per frame are worst-case stuffed (``mapping.frame_bits``).
+        """
+        cycles = self.sync_count
+        span_ns = (self._last_sync_ns - self._t_first_sync) if self._t_first_sync is not None and \
+            self._last_sync_ns is not None else 0
+        frames = sum(self._frames.values())
+        bits = sum(M.frame_bits(dlc) * n for (cob, dlc), n in self._frames.items())
+        names = {0x080: "SYNC", 0x700: "heartbeat", 0x080 + self.cfg.node_id: "EMCY", 0x580: "SDO tx", 0x600: "SDO rx",
+                 0x000: "NMT"}
+        by = {}
+        for (cob, dlc), n in sorted(self._frames.items()):
+            name = names.get(cob) or names.get(cob & 0x780) or ("PDO" if 0x180 <= cob < 0x580 else "other")
+            by[f"0x{cob:03X} {name} ({dlc} B)"] = n
+        rate = self.cfg.transport.bitrate_bps
+        return {"cycles": cycles, "span_s": round(span_ns * 1e-9, 3), "frames": frames,
+                "frames_per_cycle": round(frames / cycles, 3) if cycles else None,
+                "bits_per_cycle": round(bits / cycles, 1) if cycles else None,
+                "bus_load": round(bits / (rate * span_ns * 1e-9), 4) if span_ns > 0 else None,
+                "bitrate_bps": rate, "by_frame": by}
+
     def close(self) -> None:
+        if self.run_dir is not None:
+            (self.run_dir / "drive_node_bus.json").write_text(json.dumps(self.bus_report(), indent=1) + "\n")
         self._flush()
         self.node.nmt.stop_heartbeat()
-        self._event("stopped", sync_count=self.sync_count)
+        self._event("stopped", sync_count=self.sync_count, stalls=self.stalls)
         for f in (self._rec, self._events):
             if f is not None:
                 f.close()
@@ -529,29 +597,11 @@ class DriveNode:
 
 
 # ====================================================================== command line
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--interface", default=T.DEFAULT_INTERFACE, choices=T.INTERFACES, help="python-can interface")
-    p.add_argument("--channel", default=None, help="bus channel (default: the interface's; udp_multicast: a group)")
-    p.add_argument("--bitrate", default="1000000", help="bit rate, bit/s (CiA 301 rates)")
-    p.add_argument("--netns", default=None, help=f"network namespace of udp_multicast (default {T.DEFAULT_NETNS})")
-    p.add_argument("--port", default=str(T.DEFAULT_UDP_PORT), help="UDP port of udp_multicast")
-    p.add_argument("--node-id", default="2", help="CANopen node id of the six-axis device (1..127)")
-    p.add_argument("--run-dir", default=None, help="write the truth record, the ring and the events here")
-    p.add_argument("--disturbance", default="forces", help="the plant's disturbance (as spm simulate)")
-    p.add_argument("--payload-error", default="0", help="the plant's payload is (1 + this) x nominal")
-    p.add_argument("--inject-at", default=None, help="raise --inject-code this many seconds after the first SYNC")
-    p.add_argument("--inject-code", default="0x8611", help="the EMCY code to inject (default 0x8611 following error)")
-    p.add_argument("--duration", default=None, help="stop by itself after this many seconds")
-    p.add_argument("--rt-priority", default="0", help="SCHED_FIFO priority of the node (1..99; 0: normal, default). "
-                   "The loop blocks in select between frames, so it cannot starve the machine")
-    p.add_argument("--control", action="store_true", help="read rig commands (reset, quit) on standard input")
-
-
 def _number(option: str, text, cast=float):
     try:
         return cast(text, 0) if cast is int else cast(text)
     except (TypeError, ValueError):
-        raise ParameterError(option, text, f"must be {'an integer' if cast is int else 'a number'}") from None
+        raise OptionError(option, text, f"must be {'an integer' if cast is int else 'a number'}") from None
 
 
 def config_from_args(a) -> NodeConfig:
@@ -566,17 +616,25 @@ def config_from_args(a) -> NodeConfig:
         check_dir_option("--run-dir", a.run_dir)
     code = _number("--inject-code", a.inject_code, int)
     if not 0x1000 <= code <= 0xFFFF:
-        raise ParameterError("--inject-code", a.inject_code, "must be an EMCY error code in [0x1000, 0xFFFF]")
-    return NodeConfig(transport=T.TransportSpec.from_options(opts), node_id=_number("--node-id", a.node_id, int),
+        raise OptionError("--inject-code", a.inject_code, "must be an EMCY error code in [0x1000, 0xFFFF]")
+    prio = _number("--rt-priority", a.rt_priority, int)
+    if not 0 <= prio <= 99:
+        raise OptionError("--rt-priority", a.rt_priority, "must be a SCHED_FIFO priority in [0, 99] (0: normal)")
+    try:
+        transport = T.TransportSpec.from_options(opts)
+    except OptionError as e:  # named by the key; here the key is a command-line option
+        raise e.renamed(f"--{e.name.replace('_', '-')}") from None
+    return NodeConfig(transport=transport, node_id=_number("--node-id", a.node_id, int),
                       run_dir=a.run_dir, disturbance=a.disturbance,
                       payload_error=_number("--payload-error", a.payload_error),
                       inject_at_s=None if a.inject_at is None else _number("--inject-at", a.inject_at),
                       inject_code=code, control=a.control,
-                      duration_s=None if a.duration is None else _number("--duration", a.duration))
+                      duration_s=None if a.duration is None else _number("--duration", a.duration), rt_priority=prio)
 
 
-def serve(cfg: NodeConfig, rt_priority: int = 0) -> int:
+def serve(cfg: NodeConfig) -> int:
     """Run a node until SIGTERM/SIGINT, ``quit`` or ``--duration``; prints one JSON ready line first."""
+    rt_priority = cfg.rt_priority
     if rt_priority:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
@@ -601,7 +659,8 @@ def serve(cfg: NodeConfig, rt_priority: int = 0) -> int:
                 node.commands.put("quit")
 
             threading.Thread(target=_stdin, daemon=True).start()
-        sys.stdout.write(json.dumps({"ready": True, "node_id": cfg.node_id, "pid": os.getpid(),
+        sys.stdout.write(json.dumps({"event": "ready", "role": "drive_node", "ready": True, "node_id": cfg.node_id,
+                                     "pid": os.getpid(),
                                      "transport": cfg.transport.describe(),
                                      "ring": str(node._ring.path) if node._ring else None}) + "\n")
         sys.stdout.flush()
@@ -617,16 +676,10 @@ def main(argv=None) -> int:
     add_arguments(p)
     a = p.parse_args(argv)
     try:
-        prio = _number("--rt-priority", a.rt_priority, int)
-        if not 0 <= prio <= 99:
-            raise ParameterError("--rt-priority", a.rt_priority, "must be a SCHED_FIFO priority in [0, 99]")
-        return serve(config_from_args(a), prio)
-    except ParameterError as e:
+        return serve(config_from_args(a))
+    except (ValidationError, SetupError) as e:
         sys.stderr.write(f"spm drive-node: error: {e}\n")
         return 2
-    except T.TransportSetupError as e:
-        sys.stderr.write(f"spm drive-node: error: {e}\n")
-        return 3
 
 
 if __name__ == "__main__":

@@ -13,8 +13,9 @@ applies the torques of the last ``write`` at that SYNC, and its TPDOs are back b
 deadline. ``read`` takes the newest complete set of TPDOs (all three), stamped with that
 SYNC's send time on ``CLOCK_MONOTONIC``; none new since the last read is ``STALE_SAMPLE``.
 ``write`` sends the two packed RPDOs; they take effect at the next SYNC, which the next
-``prepare`` sends. A read with no SYNC since the previous read (a loop that never calls
-``prepare``, or a tick that skipped it) sends one itself, for the next read.
+``prepare`` sends. A caller that never calls ``prepare`` gets a SYNC from each read instead,
+for the next read; a loop that prepares but skipped it once (a tick that overran) gets one stale
+read (``FALLBACK_AFTER_READS``).
 
 Frames are received by canopen's ``can.Notifier`` thread: its callbacks fill preallocated
 buffers (a double buffer per TPDO set), and ``read`` only copies the newest one. Nothing
@@ -36,9 +37,10 @@ from typing import Mapping
 import numpy as np
 from numba import njit
 
-from spm_model import ParameterError, PlatformParams
+from spm_model import OptionError, PlatformParams, SetupError
+from spm_model.argcheck import existing_file
 
-from ..drive import (PREPARE_MARGIN_NS, Cia402StateMachine, Drive, DriveCommand, DriveRequest, DriveState,
+from ..drive import (Cia402StateMachine, Drive, DriveCommand, DriveRequest, DriveState,
                      EncoderSample, FaultCode, PlantTruth, Status)
 from . import cia402 as X
 from . import mapping as M
@@ -54,6 +56,18 @@ _STATE_BITS = {st: 0 for st in DriveState}
 _STATE_BITS[S.FAULT] = _STATE_BITS[S.FAULT_REACTION_ACTIVE] = _FAULT
 _STATE_BITS[S.QUICK_STOP_ACTIVE] = int(Status.QUICK_STOP)
 _SYNC_RING = 64
+DIAG_N = 1 << 16
+# The heartbeat consumer counts silence only while it runs itself: a read more than this after the
+# previous one means the servo did not run (a stall of this machine), and the node's heartbeats could
+# not have been taken in meanwhile, so that time is not held against the node.
+WATCH_GAP_NS = 5_000_000
+# A read that finds no SYNC sent since the previous one sends one itself, for the next read, but only for a
+# caller that does not call prepare (none in the last this many reads): a loop that prepares and skipped
+# it once (a tick that overran) gets one stale read, and its next prepare sends the SYNC again. A SYNC
+# sent from every read as well would keep the prepare's from going out (two within a quarter period).
+FALLBACK_AFTER_READS = 8
+REPORT_NAME = "drive_canopen.json"  # the master's record in the run directory, written at close
+TIMES_NAME = "drive_canopen_times.npz"  # its SYNC and write times (ns, CLOCK_MONOTONIC)
 PRE_OPERATIONAL, OPERATIONAL = 127, 5
 # canopen's receive thread must get the GIL within a fraction of the period of a frame's arrival. CPython
 # hands it over after sys.getswitchinterval() (5 ms by default) when the holder does not release it, and
@@ -62,22 +76,62 @@ PRE_OPERATIONAL, OPERATIONAL = 127, 5
 GIL_SWITCH_INTERVAL_S = 1e-4
 
 
-class DriveSetupError(RuntimeError):
+class DriveSetupError(SetupError):
     """The drive could not be opened (no answer, a configuration that does not read back); one line."""
 
     def __init__(self, message: str):
         super().__init__(" ".join(str(message).split()))
 
 
+OPTION = "--drive-option"  # how the errors name a setting: ``--drive-option node_id``
+
+
 def _int(options: Mapping[str, str], key: str, default: int, lo: int, hi: int, unit: str = "") -> int:
     raw = options.get(key, default)
+    allowed = f"must be an integer in [{lo}, {hi}]{' ' + unit if unit else ''}"
     try:
         v = int(str(raw), 0)
     except ValueError:
-        raise ParameterError(key, raw, f"must be an integer in [{lo}, {hi}]{' ' + unit if unit else ''}") from None
+        raise OptionError(f"{OPTION} {key}", raw, allowed) from None
     if not lo <= v <= hi:
-        raise ParameterError(key, raw, f"must be an integer in [{lo}, {hi}]{' ' + unit if unit else ''}")
+        raise OptionError(f"{OPTION} {key}", raw, allowed)
     return v
+
+
+def _real(options: Mapping[str, str], key: str, default: float, lo: float, hi: float, unit: str = "") -> float:
+    raw = options.get(key, default)
+    allowed = f"must be a number in [{lo:g}, {hi:g}]{' ' + unit if unit else ''}"
+    try:
+        v = float(str(raw))
+    except ValueError:
+        raise OptionError(f"{OPTION} {key}", raw, allowed) from None
+    if not (math.isfinite(v) and lo <= v <= hi):
+        raise OptionError(f"{OPTION} {key}", raw, allowed)
+    return v
+
+
+#: The settings of ``--drive canopen`` (``--drive-option KEY=VALUE``), with what each means.
+OPTIONS = {
+    "interface": "python-can interface: udp_multicast (default here), socketcan, remote, virtual",
+    "channel": "the bus: a multicast group (udp_multicast), can0 (socketcan), ws://127.0.0.1:PORT/ (remote)",
+    "bitrate": "bit rate, bit/s (CiA 301 rates; default 1000000)",
+    "netns": "udp_multicast: the project's network namespace (default spm-can)",
+    "port": "udp_multicast: the UDP port",
+    "node_id": "the six-axis device's node id (default 2)",
+    "master_id": "the master's own node id, for its heartbeat (default 1)",
+    "heartbeat_ms": "heartbeat period of node and master, ms (default 10)",
+    "heartbeat_misses": "heartbeats missed before the other side is lost (default 3: 30 ms)",
+    "sync_loss_cycles": "the node's SYNC-loss reaction after this many missed cycles (0: off; default 250)",
+    "command_timeout_ms": "how long a state-machine command waits for the statusword (default 50)",
+    "quick_stop_decel_mps2": "the drive's quick-stop ramp, m/s^2 (0x6085; default 8)",
+    "eds": "the device's EDS file (default the shipped spm_hexapod.eds)",
+    "truth_ring": "the drive node's truth ring (default RUN_DIR/drive_node_truth.ring)",
+    "rx_priority": "SCHED_FIFO priority of canopen's receive thread (0: normal; default 0)",
+    # read by spm launch for the drive node it starts (the master ignores them)
+    "node_rt_priority": "spm launch: SCHED_FIFO priority of the drive node process (0: normal)",
+    "node_inject_at_s": "spm launch: the node raises node_inject_code this long after its first SYNC (a test)",
+    "node_inject_code": "spm launch: the EMCY code to inject (default 0x8611, following error)",
+}
 
 
 @dataclass(frozen=True)
@@ -85,8 +139,9 @@ class CanopenDriveConfig:
     """The master's options (validated; ``from_options`` parses ``--drive-option`` strings).
 
     Heartbeats: both the node and the master produce one every ``heartbeat_ms``; each side
-    declares the other lost after ``heartbeat_misses`` periods (the consumer time). The node's
-    own SYNC-loss reaction follows ``sync_loss_cycles`` missed cycles (written to the simulated
+    declares the other lost after ``heartbeat_misses`` periods (the consumer time), counted
+    only while the watching side itself runs (see ``Cia402CanopenDrive.read``). The node's own
+    SYNC-loss reaction follows ``sync_loss_cycles`` missed cycles (written to the simulated
     node's 0x2000:2; a real drive has its own, vendor-specific, setting).
     """
 
@@ -102,6 +157,10 @@ class CanopenDriveConfig:
     eds: str | None = None
     truth_ring: str | None = None
     rx_priority: int = 0  # SCHED_FIFO priority of canopen's receive thread (0: leave it as it is; opt-in)
+    node_rt_priority: int = 0  # the drive node spm launch starts (the master does not use these three)
+    node_inject_at_s: float | None = None
+    node_inject_code: int = 0x8611
+    run_dir: str | None = None  # where the master writes its own record (drive_canopen.json) at close
 
     def __post_init__(self):
         for name, v, lo, hi in (("node_id", self.node_id, 1, 127), ("master_id", self.master_id, 1, 127),
@@ -110,17 +169,28 @@ class CanopenDriveConfig:
                                 ("sync_loss_cycles", self.sync_loss_cycles, 0, 65535),
                                 ("command_timeout_ms", self.command_timeout_ms, 5, 1000),
                                 ("period_ns", self.period_ns, 250_000, 100_000_000),
-                                ("rx_priority", self.rx_priority, 0, 99)):
+                                ("rx_priority", self.rx_priority, 0, 99),
+                                ("node_rt_priority", self.node_rt_priority, 0, 99),
+                                ("node_inject_code", self.node_inject_code, 0x1000, 0xFFFF)):
             if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
-                raise ParameterError(name, v, f"must be an integer in [{lo}, {hi}]")
+                raise OptionError(f"{OPTION} {name}", v, f"must be an integer in [{lo}, {hi}]")
         if self.node_id == self.master_id:
-            raise ParameterError("master_id", self.master_id, f"must differ from node_id {self.node_id}")
+            raise OptionError(f"{OPTION} master_id", self.master_id, f"must differ from node_id {self.node_id}")
         if not (math.isfinite(self.quick_stop_decel_mps2) and 0.1 <= self.quick_stop_decel_mps2 <= 100):
-            raise ParameterError("quick_stop_decel", self.quick_stop_decel_mps2, "must be in [0.1, 100] m/s^2")
-        M.check_budget(self.budget())
+            raise OptionError(f"{OPTION} quick_stop_decel_mps2", self.quick_stop_decel_mps2,
+                              "must be a number in [0.1, 100] m/s^2")
+        if self.node_inject_at_s is not None and not (math.isfinite(self.node_inject_at_s)
+                                                      and 0 <= self.node_inject_at_s <= 86400):
+            raise OptionError(f"{OPTION} node_inject_at_s", self.node_inject_at_s, "must be a number in [0, 86400] s")
+        M.check_budget(self.budget(), name=OPTION, value=self.budget_settings())
 
     def budget(self) -> M.BusBudget:
         return M.layout_budget(self.transport.bitrate_bps, self.period_ns * 1e-9, heartbeat_s=self.heartbeat_ms * 1e-3)
+
+    def budget_settings(self) -> str:
+        """The settings the bus load follows from, as ``--drive-option`` words (the budget error shows them)."""
+        return (f"bitrate={self.transport.bitrate_bps} heartbeat_ms={self.heartbeat_ms} "
+                f"(servo period {self.period_ns / 1000:g} us)")
 
     @property
     def consumer_ms(self) -> int:
@@ -128,12 +198,15 @@ class CanopenDriveConfig:
 
     @classmethod
     def from_options(cls, options: Mapping[str, str], period_ns: int = 1_000_000, run_dir: str | None = None):
-        known = {"interface", "channel", "bitrate", "netns", "port", "node_id", "master_id", "heartbeat_ms",
-                 "heartbeat_misses", "sync_loss_cycles", "command_timeout_ms", "eds", "truth_ring", "rx_priority"}
-        unknown = sorted(set(options) - known)
+        """The configuration of ``--drive-option KEY=VALUE`` strings (:data:`OPTIONS`); one-line OptionErrors."""
+        unknown = sorted(set(options) - set(OPTIONS))
         if unknown:
-            raise ParameterError("--drive-option", unknown[0], f"is not an option of the canopen drive; allowed: "
-                                                               f"{', '.join(sorted(known))}")
+            raise OptionError(OPTION, unknown[0], f"is not a setting of the canopen drive; allowed: "
+                                                  f"{', '.join(OPTIONS)}")
+        try:
+            transport = TransportSpec.from_options(options)
+        except OptionError as e:
+            raise e.renamed(f"{OPTION} {e.name}") from None
         ring = options.get("truth_ring")
         if ring is None and run_dir:
             from pathlib import Path
@@ -141,14 +214,23 @@ class CanopenDriveConfig:
             from .truth_ring import FILE_NAME
 
             ring = str(Path(run_dir) / FILE_NAME)
-        return cls(transport=TransportSpec.from_options(options), node_id=_int(options, "node_id", 2, 1, 127),
+        inject_at = options.get("node_inject_at_s")
+        eds = options.get("eds")
+        if eds is not None:
+            existing_file(f"{OPTION} eds", eds, "an existing EDS file (CiA 306)")
+        return cls(transport=transport, node_id=_int(options, "node_id", 2, 1, 127),
                    master_id=_int(options, "master_id", 1, 1, 127),
                    heartbeat_ms=_int(options, "heartbeat_ms", 10, 1, 1000, "ms"),
                    heartbeat_misses=_int(options, "heartbeat_misses", 3, 1, 1000),
                    sync_loss_cycles=_int(options, "sync_loss_cycles", 250, 0, 65535),
                    command_timeout_ms=_int(options, "command_timeout_ms", 50, 5, 1000, "ms"),
+                   quick_stop_decel_mps2=_real(options, "quick_stop_decel_mps2", 8.0, 0.1, 100.0, "m/s^2"),
                    rx_priority=_int(options, "rx_priority", 0, 0, 99),
-                   period_ns=period_ns, eds=options.get("eds"), truth_ring=ring)
+                   node_rt_priority=_int(options, "node_rt_priority", 0, 0, 99),
+                   node_inject_at_s=None if inject_at is None else _real(options, "node_inject_at_s", 0, 0, 86400,
+                                                                         "s"),
+                   node_inject_code=_int(options, "node_inject_code", 0x8611, 0x1000, 0xFFFF),
+                   period_ns=period_ns, eds=eds, truth_ring=ring, run_dir=run_dir)
 
 
 @njit(cache=True, nogil=True)
@@ -175,8 +257,6 @@ class RingTruth(PlantTruth):
     """The node's true state for the last sample, from its shared-memory ring (found by the SYNC's time)."""
 
     def __init__(self, drive: "Cia402CanopenDrive", path: str):
-        from .truth_ring import TruthRingReader
-
         self._drive = drive
         self._path = path
         self._reader = None
@@ -229,6 +309,7 @@ class Cia402CanopenDrive(Drive):
         self._sync_t = np.zeros(_SYNC_RING, dtype=np.int64)
         self._sync_deadline = -1
         self._seq_at_last_read = 0
+        self._reads_since_prepare = FALLBACK_AFTER_READS + 1  # until the caller shows that it prepares
         self.last_sample_sync_ns = 0
         # the position set: pending per TPDO, then a double buffer of complete sets
         self._tp_seq = [-1, -1, -1]
@@ -243,11 +324,20 @@ class Cia402CanopenDrive(Drive):
         self._have_counts = False
         self._permille = np.zeros(M.N_AXES, dtype=np.int64)
         self._last_hb_ns = None
+        self._last_watch_ns = None  # the previous read: the heartbeat consumer's own liveness
+        self.heartbeat_lost_at_ns = None  # when the consumer declared the node lost (CLOCK_MONOTONIC)
+        self.heartbeat_silent_ms = None  # how long the node had been silent then (own stalls excluded)
         self._node_nmt = None
-        self.tpdo_back_ns = np.zeros(16384, dtype=np.int64)  # SYNC sent to its last TPDO received (ring, diagnostics)
-        self.counters = {"syncs": 0, "fallback_syncs": 0, "sets": 0, "stale_reads": 0, "errors": 0}
+        # diagnostics, rings of DIAG_N (the last ~65 s at 1 kHz): what the summary's timing comes from
+        self.tpdo_back_ns = np.zeros(DIAG_N, dtype=np.int64)  # SYNC sent to its last TPDO received
+        self.sync_sent_ns = np.zeros(DIAG_N, dtype=np.int64)  # every SYNC's send time
+        self.write_ns = np.zeros(DIAG_N, dtype=np.int64)  # every applied write's time (the command delay's start)
+        self.sample_age_ns = np.zeros(DIAG_N, dtype=np.int64)  # read time minus the sample's SYNC, fresh reads
+        self._n_age = 0
+        self._n_write = 0
+        self.counters = {"syncs": 0, "fallback_syncs": 0, "sets": 0, "stale_reads": 0, "reads": 0, "writes": 0,
+                         "errors": 0}
         self._truth = RingTruth(self, self.cfg.truth_ring) if self.cfg.truth_ring else None
-        clip_to_permille(np.zeros(6), 1.0, 1.0, self._permille)  # compiled (or loaded) now, not in the first tick
 
     # ================================================================ connection and configuration
     def _connect(self) -> None:
@@ -283,9 +373,16 @@ class Cia402CanopenDrive(Drive):
         self._net, self._node, self._master = net, node, master
         self._sync_msg = can.Message(arbitration_id=0x080, data=bytearray(), is_extended_id=False)
 
+    def _sdo_var(self, index: int, sub: int = 0):
+        """canopen's SDO variable of ``index:sub`` (a plain variable has no subindex of its own)."""
+        from canopen.objectdictionary import ODVariable
+
+        if isinstance(self._node.object_dictionary[index], ODVariable):
+            return self._node.sdo[index]
+        return self._node.sdo[index][sub]
+
     def _sdo_get(self, index: int, sub: int = 0):
-        var = self._node.sdo[index] if sub == 0 and not hasattr(self._node.object_dictionary[index], "subindices") \
-            else self._node.sdo[index][sub]
+        var = self._sdo_var(index, sub)
         return var, var.raw
 
     def _ensure(self, index: int, sub: int, value: int, what: str) -> None:
@@ -433,6 +530,7 @@ class Cia402CanopenDrive(Drive):
                                   f"configure: {type(e).__name__}: {e}") from None
         self._comm_lost = False
         self._last_hb_ns = time.monotonic_ns()  # the consumer starts now (its first heartbeat is due within one period)
+        self._last_watch_ns = None
         self._sync_deadline = -1
         self._returned_seq = self._done_seq
         self._have_counts = False
@@ -460,8 +558,10 @@ class Cia402CanopenDrive(Drive):
         if net is None:
             return
         try:
+            from canopen.nmt import NmtSlave
+
             for n in list(net.nodes.values()):
-                if hasattr(n.nmt, "stop_heartbeat"):
+                if isinstance(n.nmt, NmtSlave):  # the master's own LocalNode produces a heartbeat
                     n.nmt.stop_heartbeat()
             net.disconnect()
         except Exception:  # noqa: BLE001 -- closing a broken bus must not raise
@@ -485,6 +585,8 @@ class Cia402CanopenDrive(Drive):
             self.counters["errors"] += 1
         finally:
             self._disconnect()
+            if self.cfg.run_dir:
+                self.write_report(self.cfg.run_dir)
 
     def _send_sync(self, t_ns: int) -> None:
         seq = self._sync_seq + 1
@@ -492,11 +594,14 @@ class Cia402CanopenDrive(Drive):
         self._sync_seq = seq
         with self._net.send_lock:
             self._net.bus.send(self._sync_msg)
-        self.counters["syncs"] += 1
+        n = self.counters["syncs"]
+        self.sync_sent_ns[n % DIAG_N] = t_ns
+        self.counters["syncs"] = n + 1
 
     def prepare(self, sample_ns: int) -> None:
         """Send the SYNC of the sample at ``sample_ns`` now (once per deadline; never two within a quarter period)."""
         try:
+            self._reads_since_prepare = 0
             if not self._operational or sample_ns <= self._sync_deadline:
                 return
             now = time.monotonic_ns()
@@ -512,12 +617,20 @@ class Cia402CanopenDrive(Drive):
             if not self._operational:
                 return _STALE | _COMM | _STATE_BITS[self.state]
             mono = time.monotonic_ns()
-            if not self._comm_lost and self._last_hb_ns is not None and \
-                    mono - self._last_hb_ns > self.cfg.consumer_ms * 1_000_000:
+            last = self._last_watch_ns
+            self._last_watch_ns = mono
+            hb = self._last_hb_ns
+            if hb is not None and last is not None and mono - last > WATCH_GAP_NS:
+                # the servo itself did not run (a stall): the consumer's timer stood still meanwhile
+                hb = self._last_hb_ns = min(mono, hb + (mono - last))
+            if not self._comm_lost and hb is not None and mono - hb > self.cfg.consumer_ms * 1_000_000:
                 self._comm_lost = True
                 self.heartbeat_lost += 1
+                self.heartbeat_lost_at_ns = mono
+                self.heartbeat_silent_ms = (mono - hb) * 1e-6
                 if self._fault_code == FaultCode.NONE:
                     self._fault_code = FaultCode.COMMUNICATION
+            self.counters["reads"] += 1
             st = _STATE_BITS[self.state] | (_COMM | _FAULT if self._comm_lost else 0)
             seq = self._done_seq
             if seq <= self._returned_seq:
@@ -547,7 +660,11 @@ class Cia402CanopenDrive(Drive):
                 sample.sample_time_ns = t
                 self.last_sample_sync_ns = t
                 self._returned_seq = seq
-            if self._sync_seq == self._seq_at_last_read:  # no SYNC since the last read: send one for the next
+                self.sample_age_ns[self._n_age % DIAG_N] = mono - t
+                self._n_age += 1
+            self._reads_since_prepare += 1
+            if self._sync_seq == self._seq_at_last_read and self._reads_since_prepare > FALLBACK_AFTER_READS:
+                # no SYNC since the last read, from a caller that does not prepare: one now, for the next read
                 if mono - self._sync_t[self._sync_seq % _SYNC_RING] >= self.period_ns // 4:
                     self._send_sync(mono)
                     self.counters["fallback_syncs"] += 1
@@ -576,6 +693,9 @@ class Cia402CanopenDrive(Drive):
             with net.send_lock:
                 net.bus.send(self._rpdo_msgs[1])
                 net.bus.send(self._rpdo_msgs[2])
+            self.write_ns[self._n_write % DIAG_N] = time.monotonic_ns()
+            self._n_write += 1
+            self.counters["writes"] = self._n_write
             return st | _LIMITED if r else st
         except Exception:  # noqa: BLE001
             self.counters["errors"] += 1
@@ -657,18 +777,78 @@ class Cia402CanopenDrive(Drive):
     def truth(self) -> PlantTruth | None:
         return self._truth
 
+    def warm_up(self) -> None:
+        """Load (or compile) the per-tick kernel; no bus, no node."""
+        clip_to_permille(np.zeros(6), 1.0, 1.0, np.zeros(6, dtype=np.int64))
+
+    # ------------------------------------------------------------------ the record
+    def report(self) -> dict:
+        """What the master measured: counts, EMCYs, heartbeat loss, sample ages (us); JSON-ready."""
+        n_age = min(self._n_age, DIAG_N)
+        n_sync = min(self.counters["syncs"], DIAG_N)
+        n_sets = min(self.counters["sets"], DIAG_N)
+        b = self.budget
+        return {
+            "name": self.name, "node_id": self.cfg.node_id, "master_id": self.cfg.master_id,
+            "interface": self.cfg.transport.interface, "channel": self.cfg.transport.channel,
+            "netns": self.cfg.transport.netns, "bitrate_bps": self.cfg.transport.bitrate_bps,
+            "cycle_us": self.period_ns / 1000, "frames_per_cycle": b.frames_per_cycle,
+            "bits_per_cycle": round(b.bits_per_cycle, 1), "bus_load": round(b.load, 4),
+            "peak_cycle_load": round(b.peak_cycle_load, 4),
+            "heartbeat_ms": self.cfg.heartbeat_ms, "heartbeat_consumer_ms": self.cfg.consumer_ms,
+            "heartbeat_lost": self.heartbeat_lost > 0, "heartbeat_lost_at_ns": self.heartbeat_lost_at_ns,
+            "heartbeat_silent_ms": self.heartbeat_silent_ms,
+            "emcy": [{"t_ns": t, "code": f"0x{c:04X}", "register": f"0x{r:02X}", "fault": X.fault_from_code(c).name,
+                      "text": X.emcy_text(c)} for t, c, r in self.emcy_log],
+            "fault_code": self.fault_code.name, "state": self.state.name,
+            "counters": dict(self.counters),
+            "sample_age_us": _dist_us(self.sample_age_ns[:n_age]),
+            "sync_period_us": _dist_us(np.diff(np.sort(self.sync_sent_ns[:n_sync]))),
+            "tpdo_back_us": _dist_us(self.tpdo_back_ns[:n_sets]),
+        }
+
+    def write_report(self, run_dir) -> None:
+        """``drive_canopen.json`` (:meth:`report`) and ``drive_canopen_times.npz`` (SYNC and write times) in ``run_dir``."""
+        import json
+        from pathlib import Path
+
+        d = Path(run_dir)
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+            n_sync = min(self.counters["syncs"], DIAG_N)
+            n_write = min(self._n_write, DIAG_N)
+            np.savez(d / TIMES_NAME, sync_sent_ns=np.sort(self.sync_sent_ns[:n_sync]),
+                     write_ns=np.sort(self.write_ns[:n_write]))
+            (d / REPORT_NAME).write_text(json.dumps(self.report(), indent=1) + "\n")
+        except OSError:
+            self.counters["errors"] += 1
+
     # ------------------------------------------------------------------ tools and tests
     def sdo_write(self, index: int, subindex: int, value: int) -> None:
         """Write an object of the device by SDO (commissioning tools; the simulated node's test port 0x2000)."""
-        od = self._node.object_dictionary[index]
-        var = self._node.sdo[index] if not hasattr(od, "subindices") else self._node.sdo[index][subindex]
-        var.raw = value
+        self._sdo_var(index, subindex).raw = value
 
     def sdo_read(self, index: int, subindex: int = 0):
         return self._sdo_get(index, subindex)[1]
 
 
+def _dist_us(ns) -> dict:
+    a = np.asarray(ns, dtype=float) * 1e-3
+    if a.size == 0:
+        return {"n": 0, "p50": None, "p99": None, "max": None}
+    return {"n": int(a.size), "p50": round(float(np.percentile(a, 50)), 1),
+            "p99": round(float(np.percentile(a, 99)), 1), "max": round(float(a.max()), 1)}
+
+
 def make_drive(request: DriveRequest) -> Cia402CanopenDrive:
-    """``--drive servo_loop.fieldbus.canopen_drive:make_drive``: the master alone, for a drive already on the bus."""
+    """``--drive canopen``: the CiA 402 master for a six-axis device on the bus (``spm launch`` starts the node).
+
+    Validates the ``--drive-option`` settings (:data:`OPTIONS`) and the bus load of the mapping
+    at that bit rate and the servo's period (refused above 80%); touches no bus (``open`` does).
+    Virtual time is refused: the twin of this drive for ``spm simulate`` is ``--drive canopen-sim``.
+    """
+    if not request.realtime:
+        raise OptionError("--drive", "canopen", "runs on the real clock against a drive node (spm launch); "
+                                                "in virtual time (spm simulate) use --drive canopen-sim, its twin")
     return Cia402CanopenDrive(request.params, CanopenDriveConfig.from_options(
         dict(request.options), period_ns=request.period_ns, run_dir=request.run_dir))

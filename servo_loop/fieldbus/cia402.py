@@ -152,6 +152,33 @@ def error_register(code: int) -> int:
     return reg
 
 
+_EMCY_TEXT = {
+    EMCY_OVER_CURRENT: "over-current",
+    EMCY_INTERNAL: "internal (device software)",
+    EMCY_ENCODER: "encoder (incremental sensor 1)",
+    EMCY_COMMUNICATION: "communication (the node lost the master's SYNC)",
+    EMCY_HEARTBEAT: "heartbeat (the node lost the master's heartbeat)",
+    EMCY_FOLLOWING_ERROR: "following error",
+    EMCY_REFERENCE_LIMIT: "reference limit (a leg at its end stop)",
+}
+_EMCY_CLASS_TEXT = {0x1000: "generic", 0x2000: "current", 0x3000: "voltage", 0x4000: "temperature",
+                    0x5000: "device hardware", 0x6000: "device software", 0x7000: "additional modules",
+                    0x8000: "monitoring", 0x9000: "external error", 0xF000: "additional functions",
+                    0xFF00: "device specific"}
+
+
+def emcy_text(code: int) -> str:
+    """A short name of an emergency error code (CiA 301 / CiA 402), for summaries."""
+    code &= 0xFFFF
+    if code in _EMCY_TEXT:
+        return _EMCY_TEXT[code]
+    if code & 0xFF00 == 0:
+        return "no error"
+    if code & 0xFF00 == 0xFF00:
+        return _EMCY_CLASS_TEXT[0xFF00]
+    return _EMCY_CLASS_TEXT.get(code & 0xF000, "unknown")
+
+
 def fault_from_code(code: int) -> FaultCode:
     """``FaultCode`` for a CiA 301 / 402 error code (0x603F, EMCY); check your drive's manual."""
     code &= 0xFFFF

@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from spm_model import ParameterError
+from spm_model import OptionError
 
 N_AXES = 6
 AXIS_OFFSET = 0x800
@@ -217,11 +217,16 @@ def six_node_layout() -> BusBudget:
     return BusBudget(1_000_000, 1e-3, (0, 6, 6) + (4,) * N_AXES, (), ())
 
 
-def check_budget(budget: BusBudget, limit: float = MAX_BUS_LOAD) -> BusBudget:
-    """``budget`` if its load is at most ``limit``; else a one-line ParameterError."""
+def check_budget(budget: BusBudget, limit: float = MAX_BUS_LOAD, name: str = "bus load", value=None) -> BusBudget:
+    """``budget`` if its load is at most ``limit``; else a one-line OptionError.
+
+    ``name`` and ``value``: the setting the error names (the caller's option and the value
+    given, ``--drive-option`` ``bitrate=500000``); by default the load itself.
+    """
     if budget.load > limit:
-        raise ParameterError("bus load", f"{budget.load:.1%}",
-                             f"must be at most {limit:.0%}: {budget.describe()}; raise the bit rate or the cycle time")
+        raise OptionError(name, f"{budget.load:.1%}" if value is None else value,
+                          f"gives a bus load of {budget.load:.1%}, above the {limit:.0%} allowed: {budget.describe()}; "
+                          "raise the bit rate or the cycle time")
     return budget
 
 

@@ -14,7 +14,7 @@ Four python-can interfaces are supported:
 * ``virtual``: python-can's in-process bus (one process only: unit tests).
 
 ``TransportSpec.from_options`` parses the drive's ``--drive-option`` strings; bad values raise
-``spm_model.ParameterError`` before anything starts, and a transport that cannot be set up
+``spm_model.OptionError`` (named by the option's key) before anything starts, and a transport that cannot be set up
 (not root, ``ip`` failing, a namespace that is not confined) raises :class:`TransportSetupError`
 with a one-line message.
 """
@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from typing import Mapping
 from urllib.parse import urlsplit
 
-from spm_model import ParameterError
+from spm_model import OptionError, SetupError
 
 INTERFACES = ("udp_multicast", "socketcan", "remote", "virtual")
 BITRATES_BPS = (10_000, 20_000, 50_000, 125_000, 250_000, 500_000, 800_000, 1_000_000)  # CiA 301 bit timing table
@@ -49,7 +49,7 @@ _CLONE_NEWNET = 0x40000000
 _IP_TIMEOUT_S = 10.0
 
 
-class TransportSetupError(RuntimeError):
+class TransportSetupError(SetupError):
     """The transport cannot be set up here (not root, ``ip`` failed, a namespace not confined); one line."""
 
     def __init__(self, message: str):
@@ -86,14 +86,14 @@ class TransportSpec:
 
     def __post_init__(self):
         if self.interface not in INTERFACES:
-            raise ParameterError("interface", self.interface, f"must be one of {', '.join(INTERFACES)}")
+            raise OptionError("interface", self.interface, f"must be one of {', '.join(INTERFACES)}")
         if isinstance(self.bitrate_bps, bool) or self.bitrate_bps not in BITRATES_BPS:
-            raise ParameterError("bitrate", self.bitrate_bps,
+            raise OptionError("bitrate", self.bitrate_bps,
                                  f"must be a CiA 301 bit rate in bit/s: {', '.join(map(str, BITRATES_BPS))}")
         if not isinstance(self.channel, str) or not self.channel:
-            raise ParameterError("channel", self.channel, "must be a non-empty string")
+            raise OptionError("channel", self.channel, "must be a non-empty string")
         if self.netns is not None and not (isinstance(self.netns, str) and _NETNS_RE.match(self.netns)):
-            raise ParameterError("netns", self.netns, "must be a namespace name of letters, digits, '_', '.', '-' "
+            raise OptionError("netns", self.netns, "must be a namespace name of letters, digits, '_', '.', '-' "
                                                       "(at most 40 characters)")
         getattr(self, f"_check_{self.interface}")()
 
@@ -101,20 +101,20 @@ class TransportSpec:
         try:
             addr = ipaddress.ip_address(self.channel)
         except ValueError:
-            raise ParameterError("channel", self.channel, "must be an IPv4 multicast group for udp_multicast "
+            raise OptionError("channel", self.channel, "must be an IPv4 multicast group for udp_multicast "
                                                           f"(e.g. {DEFAULT_GROUP})") from None
         if addr.version != 4 or not addr.is_multicast:
-            raise ParameterError("channel", self.channel, "must be an IPv4 multicast group (224.0.0.0/4) for "
+            raise OptionError("channel", self.channel, "must be an IPv4 multicast group (224.0.0.0/4) for "
                                                           f"udp_multicast (e.g. {DEFAULT_GROUP})")
         if self.netns is None:
-            raise ParameterError("netns", "none", "udp_multicast needs the project's own network namespace "
+            raise OptionError("netns", "none", "udp_multicast needs the project's own network namespace "
                                                       f"(e.g. {DEFAULT_NETNS}): its traffic never leaves it")
         if isinstance(self.port, bool) or not (isinstance(self.port, int) and 1024 <= self.port <= 65535):
-            raise ParameterError("port", self.port, "must be a UDP port in [1024, 65535]")
+            raise OptionError("port", self.port, "must be a UDP port in [1024, 65535]")
 
     def _check_socketcan(self):
         if not _IFNAME_RE.match(self.channel):
-            raise ParameterError("channel", self.channel, "must be a SocketCAN interface name (e.g. can0, vcan0)")
+            raise OptionError("channel", self.channel, "must be a SocketCAN interface name (e.g. can0, vcan0)")
 
     def _check_remote(self):
         parts = urlsplit(self.channel)
@@ -123,18 +123,18 @@ class TransportSpec:
         except ValueError:
             port = None
         if parts.scheme != "ws" or not parts.hostname or port is None:
-            raise ParameterError("channel", self.channel, "must be ws://127.0.0.1:PORT/ for remote")
+            raise OptionError("channel", self.channel, "must be ws://127.0.0.1:PORT/ for remote")
         if not _is_loopback_host(parts.hostname):
-            raise ParameterError("channel", self.channel, "must name a loopback host (127.0.0.1, ::1, localhost): "
+            raise OptionError("channel", self.channel, "must name a loopback host (127.0.0.1, ::1, localhost): "
                                                           "CAN-over-IP traffic never leaves the machine")
         if self.netns is not None:
-            raise ParameterError("netns", self.netns, "is only for udp_multicast and socketcan")
+            raise OptionError("netns", self.netns, "is only for udp_multicast and socketcan")
 
     def _check_virtual(self):
         if len(self.channel) > 40:
-            raise ParameterError("channel", self.channel, "must be a short name (at most 40 characters)")
+            raise OptionError("channel", self.channel, "must be a short name (at most 40 characters)")
         if self.netns is not None:
-            raise ParameterError("netns", self.netns, "is only for udp_multicast and socketcan")
+            raise OptionError("netns", self.netns, "is only for udp_multicast and socketcan")
 
     # ------------------------------------------------------------ from strings
     @classmethod
@@ -146,7 +146,7 @@ class TransportSpec:
         """
         interface = str(options.get("interface", DEFAULT_INTERFACE))
         if interface not in INTERFACES:
-            raise ParameterError("interface", interface, f"must be one of {', '.join(INTERFACES)}")
+            raise OptionError("interface", interface, f"must be one of {', '.join(INTERFACES)}")
         channel = str(options.get("channel", DEFAULT_CHANNELS[interface]))
         bitrate = _int_option("bitrate", options.get("bitrate", "1000000"))
         port = _int_option("port", options.get("port", str(DEFAULT_UDP_PORT)))
@@ -168,7 +168,7 @@ def _int_option(name: str, text) -> int:
     try:
         return int(str(text), 0)
     except ValueError:
-        raise ParameterError(name, text, "must be an integer") from None
+        raise OptionError(name, text, "must be an integer") from None
 
 
 def _is_loopback_host(host: str) -> bool:
@@ -199,6 +199,13 @@ def _require_root(what: str) -> None:
     if os.geteuid() != 0:
         raise TransportSetupError(f"cannot {what}: not root (network namespaces need CAP_SYS_ADMIN); run as root, "
                                   "or use interface=socketcan or interface=remote")
+
+
+def require_namespace_tools(what: str) -> None:
+    """Root and ``ip``, or a one-line :class:`TransportSetupError` saying which is missing (checked before a run)."""
+    _require_root(what)
+    if shutil.which("ip") is None:
+        raise TransportSetupError(f"cannot {what}: the 'ip' command (iproute2) is not installed")
 
 
 def namespace_exists(name: str) -> bool:
@@ -365,7 +372,7 @@ def open_bus(spec: TransportSpec, **kwargs):
 def remote_server_argv(spec: TransportSpec, python: str) -> list[str]:
     """The command line of a python-can-remote relay for ``spec`` (loopback only; a virtual bus inside)."""
     if spec.interface != "remote":
-        raise ParameterError("interface", spec.interface, "a relay server is only for interface=remote")
+        raise OptionError("interface", spec.interface, "a relay server is only for interface=remote")
     parts = urlsplit(spec.channel)
     return [python, "-m", "can_remote", "-i", "virtual", "-c", "spm-relay", "-H", parts.hostname, "-p",
             str(parts.port)]

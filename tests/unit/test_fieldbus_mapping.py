@@ -8,7 +8,7 @@ from servo_loop.drive import Cia402StateMachine, DriveCommand, DriveState, Fault
 from servo_loop.fieldbus import cia402 as X
 from servo_loop.fieldbus import eds as E
 from servo_loop.fieldbus import mapping as M
-from spm_model import ParameterError, default_params
+from spm_model import OptionError, default_params
 
 S, C = DriveState, DriveCommand
 
@@ -27,7 +27,7 @@ def test_one_rpdo_and_one_tpdo_per_axis_do_not_fit_1_mbit_at_1_khz():
     assert b.frames_per_cycle == 13
     assert 1250 <= b.bits_per_cycle <= 1350  # "about 1,300 bits a cycle"
     assert b.load > 1.0
-    with pytest.raises(ParameterError, match="bus load"):
+    with pytest.raises(OptionError, match="bus load"):
         M.check_budget(b)
 
 
@@ -53,7 +53,7 @@ def test_the_budget_is_refused_above_80_percent_in_one_line(bitrate, cycle_s, ok
     if ok:
         assert M.check_budget(b) is b
     else:
-        with pytest.raises(ParameterError) as e:
+        with pytest.raises(OptionError) as e:
             M.check_budget(b)
         assert "\n" not in str(e.value) and "80%" in str(e.value)
 
@@ -124,7 +124,7 @@ def test_statuswords_decode_to_their_states():
 
 def test_controlwords_follow_the_contract_table():
     # every allowed transition, driven by the controlword that commands it, reaches the contract's state
-    from drive_conformance import EXPECTED_TRANSITIONS
+    from hil.conformance import EXPECTED_TRANSITIONS
 
     for (state, cmd), expected in EXPECTED_TRANSITIONS.items():
         got = X.command_from_controlword(X.controlword(cmd), 0x0000 if cmd != C.FAULT_RESET else 0, state)
