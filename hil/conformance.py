@@ -377,6 +377,8 @@ class Harness:
         self.now = int(self.clock.now_ns())
         self.read_status = 0
         self.closed = False
+        self.trace: list[tuple[np.ndarray, int]] | None = None  # (counts, sample time) of each read, when tracing
+        self.first_write_ns: int | None = None  # the first write since start_trace
 
     # ------------------------------------------------------------ derived quantities
     @property
@@ -398,9 +400,13 @@ class Harness:
 
     def read(self) -> int:
         self.read_status = self.drive.read(self.now, self.sample)
+        if self.trace is not None:
+            self.trace.append((self.sample.counts.copy(), int(self.sample.sample_time_ns)))
         return self.read_status
 
     def write(self, force) -> int:
+        if self.trace is not None and self.first_write_ns is None:
+            self.first_write_ns = self.now
         return self.drive.write(np.asarray(force, dtype=float), self.now)
 
     def tick(self, force=None) -> tuple[int, int | None]:
@@ -502,11 +508,55 @@ class Harness:
         return False
 
     # ------------------------------------------------------------ motion measurement
-    def leg_speeds(self, counts_history: list[np.ndarray], window: int) -> np.ndarray:
-        """Max leg speed (m/s) over each ``window`` ticks of a counts history."""
+    def leg_speeds(self, counts_history: list[np.ndarray], window: int, times_ns: list[int] | None = None) -> np.ndarray:
+        """Max leg speed (m/s) over each ``window`` reads of a counts history.
+
+        ``times_ns``: the samples' times; the speed is then the count change over the time between
+        the samples, as a drive on a real clock needs (a tick lasts a period only on a virtual one,
+        and a stale read repeats the previous sample). Without them, or where two samples have
+        the same time, each read counts one period.
+        """
         c = np.asarray(counts_history, dtype=np.int64)
         d = np.abs(c[window::window] - c[:-window:window]) if len(c) > window else np.zeros((0, N_AXES))
-        return d.max(axis=1) * self.mpc / (window * self.period * 1e-9) if len(d) else np.zeros(0)
+        if not len(d):
+            return np.zeros(0)
+        nominal = window * self.period * 1e-9
+        if times_ns is None:
+            return d.max(axis=1) * self.mpc / nominal
+        t = np.asarray(times_ns, dtype=np.int64)
+        dt = (t[window::window] - t[:-window:window])[:len(d)] * 1e-9
+        return d.max(axis=1) * self.mpc / np.where(dt > 0, dt, nominal)
+
+    def start_trace(self) -> None:
+        """Keep (counts, sample time) of every read, and the first write's time, from now on (see :meth:`acceleration`)."""
+        self.trace = [(self.counts(), int(self.sample.sample_time_ns))]
+        self.first_write_ns = None
+
+    def acceleration(self) -> tuple[np.ndarray, float]:
+        """Each leg's acceleration (m/s^2) under the force written since :meth:`start_trace`; and the samples' span (s).
+
+        A least-squares fit of ``x = c0 + c1 t + a t^2 / 2`` to the samples taken at or after the
+        first write (each sample time once: a stale read repeats one), on their own times: what a
+        constant force does, however long the ticks took and wherever between the write and the
+        next sample the drive applied it (the fit's free linear term takes that up).
+        """
+        assert self.trace and self.first_write_ns is not None, "start_trace() and a write first"
+        from_ns = self.first_write_ns
+        seen: dict[int, np.ndarray] = {}
+        for c, t in self.trace:
+            if t >= from_ns:
+                seen.setdefault(t, c)
+        ts = np.array(sorted(seen), dtype=np.int64)
+        assert len(ts) >= 4, f"only {len(ts)} distinct samples after the force was written"
+        x = np.array([seen[t] for t in ts], dtype=float) * self.mpc
+        tt = (ts - ts[0]) * 1e-9
+        basis = np.column_stack([np.ones_like(tt), tt, 0.5 * tt * tt])
+        coef, *_ = np.linalg.lstsq(basis, x - x[0], rcond=None)
+        return coef[2], float(tt[-1])
+
+    def count_tolerance_mps2(self, span_s: float, counts: float = 2.0) -> float:
+        """The acceleration that moves ``counts`` counts in ``span_s`` from rest: the fit's quantisation slack."""
+        return 2.0 * counts * self.mpc / (span_s * span_s)
 
 
 def _name(v) -> str:
@@ -640,13 +690,18 @@ class DriveConformance:
     # ------------------------------------------------------------------ force limits
     @pytest.mark.parametrize("direction", ["extend", "retract"])
     def test_force_above_peak_is_limited_and_accelerates_no_faster(self, make_dut, direction):
+        """Above the peak force the command is clipped to it: the legs accelerate as at the peak, not faster, not less.
+
+        Compared by each run's fitted acceleration on its samples' own times (``Harness.acceleration``):
+        on a real clock the ten ticks of two runs do not last equally long.
+        """
         sign = 1.0 if direction == "extend" else -1.0
-        moves = {}
+        accel, spans = {}, {}
         for label, scale in (("peak", 1.0), ("above", 1.5), ("huge", 1e6)):
             h = make_dut()
             h.open()
             h.enable()
-            c0 = h.counts()
+            h.start_trace()
             statuses = h.run(np.full(N_AXES, sign * scale * h.peak), 10)
             for k, (_, ws) in enumerate(statuses):
                 assert not ws & (Status.NOT_ENABLED | Status.NON_FINITE | Status.FAULT), f"{label} tick {k}: {_bits(ws)}"
@@ -654,14 +709,18 @@ class DriveConformance:
                     assert ws & Status.LIMITED, f"{label} tick {k}: {sign * scale * h.peak:.0f} N: {_bits(ws)}"
                 else:
                     assert not ws & Status.LIMITED, f"exactly the peak force is not limited: {_bits(ws)}"
-            moves[label] = (h.counts() - c0) * sign
+            a, spans[label] = h.acceleration()
+            accel[label] = a * sign
             h.settle()
             h.close()
-        tol = max(2, 0.02 * np.abs(moves["peak"]).max())
-        assert np.all(moves["peak"] > 0)
+        # 2% of the peak's acceleration, or what 2 counts of quantisation make of it over the run
+        tol = max(h.count_tolerance_mps2(spans["peak"]), 0.02 * np.abs(accel["peak"]).max())
+        assert np.all(accel["peak"] > 0), f"no acceleration at the peak force: {accel['peak']} m/s^2"
         for label in ("above", "huge"):
-            assert np.all(moves[label] <= moves["peak"] + tol), f"{label}: {moves[label]} vs peak {moves['peak']}"
-            assert np.all(moves[label] >= moves["peak"] - tol), f"{label}: clipped, not dropped: {moves[label]}"
+            assert np.all(accel[label] <= accel["peak"] + tol), \
+                f"{label}: {np.round(accel[label], 2)} vs peak {np.round(accel['peak'], 2)} m/s^2"
+            assert np.all(accel[label] >= accel["peak"] - tol), \
+                f"{label}: clipped, not dropped: {np.round(accel[label], 2)} vs peak {np.round(accel['peak'], 2)} m/s^2"
 
     def test_limited_is_per_axis(self, dut):
         dut.open()
@@ -681,12 +740,13 @@ class DriveConformance:
     def test_non_finite_command_is_refused_and_previous_kept(self, make_dut, bad):
         bad_cmd = {"nan": lambda f: _put(f, 0, np.nan), "inf": lambda f: _put(f, 3, np.inf),
                    "-inf": lambda f: _put(f, 5, -np.inf), "all_nan": lambda f: np.full(N_AXES, np.nan)}[bad]
-        runs = []
+        runs, accel, spans = [], [], []
         for with_bad in (False, True):
             h = make_dut()
             h.open()
             h.enable()
             c0 = h.counts()
+            h.start_trace()
             good = h.hold + 60.0
             h.run(good, 10)
             for k in range(20):
@@ -696,12 +756,17 @@ class DriveConformance:
                     assert not ws & Status.NOT_ENABLED, _bits(ws)
             assert h.drive.state == S.OPERATION_ENABLED
             runs.append(h.counts() - c0)
+            a, span = h.acceleration()  # the held good command's, on the samples' own times
+            accel.append(a)
+            spans.append(span)
             h.settle()
             h.close()
         clean, dirty = runs
         assert np.all(clean > 0.1e-3 / h.mpc), f"the valid command did not move the legs: {clean} counts"
-        tol = max(2, 0.02 * np.abs(clean).max())
-        assert np.all(np.abs(dirty - clean) <= tol), f"with {bad}: {dirty} vs clean {clean} counts"
+        # 2% of the clean run's acceleration, or what 2 counts of quantisation make of it over the run
+        tol = max(h.count_tolerance_mps2(spans[0]), 0.02 * np.abs(accel[0]).max())
+        assert np.all(np.abs(accel[1] - accel[0]) <= tol), \
+            f"with {bad}: {np.round(accel[1], 3)} vs clean {np.round(accel[0], 3)} m/s^2 ({dirty} vs {clean} counts)"
 
     # ------------------------------------------------------------------ faults
     @pytest.mark.parametrize("from_state", [S.OPERATION_ENABLED, S.SWITCH_ON_DISABLED, S.SWITCHED_ON], ids=_name)
@@ -775,8 +840,10 @@ class DriveConformance:
         last = {"coasting": dut.hold, "at_rest": dut.hold, "accelerating": dut.hold + 60.0,
                 "before_first_write": None}[lead_in]
         hist = [dut.counts()]
+        times = [dut.sample.sample_time_ns]
         dut.tick(last)
         hist.append(dut.counts())
+        times.append(dut.sample.sample_time_ns)
         st = dut.drive.quick_stop(dut.now)
         assert not st & Status.REFUSED, _bits(st)
         assert dut.drive.state == S.QUICK_STOP_ACTIVE or dut.drive.state == S.SWITCH_ON_DISABLED
@@ -785,6 +852,7 @@ class DriveConformance:
         for k in range(n_max):
             rs, ws = dut.tick(dut.hold)
             hist.append(dut.counts())
+            times.append(dut.sample.sample_time_ns)
             st = dut.drive.state
             if st == S.QUICK_STOP_ACTIVE:
                 assert rs & Status.QUICK_STOP, f"tick {k}: read in QUICK_STOP_ACTIVE: {_bits(rs)}"
@@ -794,8 +862,8 @@ class DriveConformance:
                 done_at = k
                 break
         window = max(1, min(10_000_000 // dut.period, len(hist) - 1))  # 10 ms (or the whole stop)
-        speeds = dut.leg_speeds(hist, window)
-        v0 = dut.leg_speeds(hist[:2], 1)[0] if len(hist) >= 2 else 0.0
+        speeds = dut.leg_speeds(hist, window, times)  # on the samples' own times: ticks are a period only virtually
+        v0 = dut.leg_speeds(hist[:2], 1, times[:2])[0] if len(hist) >= 2 else 0.0
         assert done_at is not None, (f"still in QUICK_STOP_ACTIVE after 2 s; leg speeds (mm/s, 10 ms windows) "
                                      f"at the end {np.round(speeds[-5:] * 1e3, 1)}")
         # decelerates: never faster than at the start (plus one count per window of quantisation)
