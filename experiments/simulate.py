@@ -20,6 +20,7 @@ import numpy as np
 from dynamics_server.compute import DynamicsComputer
 from dynamics_server.simulated_link import SimulatedLink
 from dynamics_server.timing import StalenessModel
+from hil.canopen_sim import CanopenTwinDrive
 from hil.disturbance import disturbance_from_option
 from hil.factory import applied_force_xy, make_drive
 from hil.plant import PlantConfig
@@ -55,6 +56,8 @@ class SimulationSetup(RunSetup):
         self.plant_cfg = PlantConfig(payload_error=opts.payload_error, amplifier_tau_s=opts.amplifier_tau_s)
         self.staleness = StalenessModel.parse(opts.staleness)
         self.use_supervisor = True
+        if self.cfg.drive != DEFAULT_DRIVE:
+            self.drive(realtime=False)  # a factory that refuses virtual time (--drive canopen) says so now
 
     def sim_drive(self) -> Drive:
         """The drive of the run: the simulated one over this setup's plant, or the ``--drive`` factory's."""
@@ -136,6 +139,8 @@ def simulate(opts: RunOptions, setup: SimulationSetup | None = None, warm: bool 
         "stopped_reason": stats.stopped_reason,
         "update_us_p50": float(np.median(cols["update_us"])),
     })
+    if isinstance(loop.drive, CanopenTwinDrive):  # the fieldbus twin: its timing model, and what it did
+        summary["drive"] = {"name": loop.drive.name, **loop.drive.timing.as_dict(), **loop.drive.counters}
     if opts.out_dir:
         write_run_dir(Path(opts.out_dir), summary, cols, opts)
     if opts.plot_dir:

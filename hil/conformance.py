@@ -280,9 +280,20 @@ def simulated_drive() -> DriveUnderTest:
 # Known, reported deviations of the simulated drive (see the final report / test docstrings).
 SIMULATED_KNOWN_DEVIATIONS: dict[str, str] = {}  # none left: the three reported were fixed in hil/
 
+def canopen_twin() -> DriveUnderTest:
+    """The built-in ``canopen-sim`` drive: the simulated drive behind the CANopen timing, virtual time."""
+    from .canopen_sim import conformance_twin
+
+    return conformance_twin()
+
+
 BUILTIN_FACTORIES: dict[str, FactorySpec] = {
     "simulated": FactorySpec("simulated", simulated_drive, SIMULATED_KNOWN_DEVIATIONS),
+    "canopen-sim": FactorySpec("canopen-sim", canopen_twin),
 }
+
+#: The factories ``spm drive-check`` runs the suite over (its generated test module reads them).
+DRIVE_CHECK_SPECS: list[FactorySpec] = []
 
 
 def register_factory(name: str, make: Callable[[], Any], known_deviations: Mapping[str, str] | None = None) -> None:

@@ -16,7 +16,10 @@ from spm_model.argcheck import integer, interval_text, real
 __all__ = ["Limit", "LIMITS", "RUN_DURATION_MAX_S", "check", "DRIVES", "DEFAULT_DRIVE"]
 
 #: The drives known by name to ``--drive`` (their factories); anything else must be ``module:callable``.
-DRIVES = {"simulated": "hil.factory:make_drive"}
+#: ``canopen``: the CiA 402 master over CANopen (real time; ``spm launch`` starts its drive node);
+#: ``canopen-sim``: its deterministic twin, the simulated drive behind the fieldbus's timing (``spm simulate``).
+DRIVES = {"simulated": "hil.factory:make_drive", "canopen": "servo_loop.fieldbus.canopen_drive:make_drive",
+          "canopen-sim": "hil.canopen_sim:make_drive"}
 DEFAULT_DRIVE = "simulated"
 
 RUN_DURATION_MAX_S = 86400.0  # a day: the longest soak (spm soak --minutes 1440)
