@@ -21,7 +21,8 @@ import time
 #: What the forkserver imports before it forks any case; ``cli_warm`` also loads the kernels there.
 PRELOAD = ["tests.support.cli_cases", "spm_cli.main", "spm_cli.commands", "servo_loop.run_setup",
            "experiments.simulate", "experiments.launch", "experiments.sweep", "dynamics_server.process",
-           "servo_loop.process", "tests.support.cli_warm"]
+           "servo_loop.process", "experiments.fieldbus_launch", "hil.canopen_sim", "spm_cli.commands.drive_cmds",
+           "tests.support.cli_warm"]
 
 
 def _child(argv: list, cwd: str, env: dict, io_dir: str) -> None:
