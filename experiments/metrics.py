@@ -131,8 +131,11 @@ def boundary_exits_vs_stalls(cols, s0_mps: float, stall_ms: float = STALL_MS, wi
     out = np.any(np.abs(s) > s0_mps, axis=1)
     t = cols["t_s"]
     stall_t = t[cols["wake_late_us"] > stall_ms * 1e3]
-    idx = np.searchsorted(stall_t, t[out], side="right") - 1
-    near = (idx >= 0) & ((t[out] - stall_t[np.maximum(idx, 0)]) <= window_ms * 1e-3)
+    if stall_t.size:
+        idx = np.searchsorted(stall_t, t[out], side="right") - 1
+        near = (idx >= 0) & ((t[out] - stall_t[np.maximum(idx, 0)]) <= window_ms * 1e-3)
+    else:  # no stall at all: none of them is near one
+        near = np.zeros(int(out.sum()), dtype=bool)
     return {"ticks_outside": int(out.sum()), "not_near_stall": int((~near).sum()), "stalls": int(stall_t.size),
             "window_ms": window_ms}
 

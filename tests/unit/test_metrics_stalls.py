@@ -80,3 +80,11 @@ def test_the_human_summary_says_which_stall_preceded_a_stop():
             "before the stop)") in summary_table(s)
     s["supervisor_stop_after_stall"] = None
     assert "stall of this machine" not in summary_table(s)
+
+
+def test_boundary_exits_in_a_run_without_any_stall_are_all_away_from_one():
+    # a launch with no stall at all but some ticks outside the boundary layer crashed the summary
+    c, _ = _cols(late_ms=0.0)
+    c["s1"][100:110] = 1.0
+    b = metrics.boundary_exits_vs_stalls(c, s0_mps=0.01)
+    assert b == {"ticks_outside": 10, "not_near_stall": 10, "stalls": 0, "window_ms": 50.0}
