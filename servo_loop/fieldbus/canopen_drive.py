@@ -12,10 +12,16 @@ practice ~0.9 ms, before the deadline), sends the SYNC: the node latches the enc
 applies the torques of the last ``write`` at that SYNC, and its TPDOs are back before the
 deadline. ``read`` takes the newest complete set of TPDOs (all three), stamped with that
 SYNC's send time on ``CLOCK_MONOTONIC``; none new since the last read is ``STALE_SAMPLE``.
-``write`` sends the two packed RPDOs; they take effect at the next SYNC, which the next
-``prepare`` sends. A caller that never calls ``prepare`` gets a SYNC from each read instead,
-for the next read; a loop that prepares but skipped it once (a tick that overran) gets one stale
-read (``FALLBACK_AFTER_READS``).
+``write`` packs the two RPDOs of torques; they take effect at the next SYNC, and go out just
+before it (every SYNC sends the torques written since the previous one first), so their ~0.15 ms
+of sending leaves the tick's path for the loop's wait, as the simulated drive's integration
+does. A caller that never calls ``prepare`` gets its RPDOs sent by ``write`` and a SYNC from
+each read, for the next read; a loop that prepares but skipped it once (a tick that overran)
+gets one stale read (``FALLBACK_AFTER_READS``).
+
+Heartbeats: the node's are consumed here (``read`` checks their age, counting only the time
+the servo ran: a stall of this machine is not the node's silence); the master's own come from
+canopen's producer of the master's ``LocalNode``.
 
 Frames are received by canopen's ``can.Notifier`` thread: its callbacks fill preallocated
 buffers (a double buffer per TPDO set), and ``read`` only copies the newest one. Nothing
@@ -310,6 +316,7 @@ class Cia402CanopenDrive(Drive):
         self._sync_deadline = -1
         self._seq_at_last_read = 0
         self._reads_since_prepare = FALLBACK_AFTER_READS + 1  # until the caller shows that it prepares
+        self._rpdo_pending = False  # torques written, to go out before the next SYNC
         self.last_sample_sync_ns = 0
         # the position set: pending per TPDO, then a double buffer of complete sets
         self._tp_seq = [-1, -1, -1]
@@ -531,6 +538,7 @@ class Cia402CanopenDrive(Drive):
         self._comm_lost = False
         self._last_hb_ns = time.monotonic_ns()  # the consumer starts now (its first heartbeat is due within one period)
         self._last_watch_ns = None
+        self._rpdo_pending = False
         self._sync_deadline = -1
         self._returned_seq = self._done_seq
         self._have_counts = False
@@ -541,7 +549,7 @@ class Cia402CanopenDrive(Drive):
         if self.state == S.SWITCH_ON_DISABLED:
             self._fault_code = FaultCode.NONE
         # the first sample, so that the read after open has one
-        self._send_sync(time.monotonic_ns())
+        self._send_sync()
         deadline = time.monotonic_ns() + 2_000_000_000
         while self._done_seq < self._sync_seq and time.monotonic_ns() < deadline:
             time.sleep(0.0002)
@@ -588,15 +596,23 @@ class Cia402CanopenDrive(Drive):
             if self.cfg.run_dir:
                 self.write_report(self.cfg.run_dir)
 
-    def _send_sync(self, t_ns: int) -> None:
-        seq = self._sync_seq + 1
-        self._sync_t[seq % _SYNC_RING] = t_ns
-        self._sync_seq = seq
-        with self._net.send_lock:
-            self._net.bus.send(self._sync_msg)
+    def _send_sync(self) -> int:
+        """The torques written since the last SYNC (RPDO1, RPDO2), then the SYNC; returns its send time (ns)."""
+        net = self._net
+        with net.send_lock:
+            if self._rpdo_pending:
+                self._rpdo_pending = False
+                net.bus.send(self._rpdo_msgs[1])
+                net.bus.send(self._rpdo_msgs[2])
+            t_ns = time.monotonic_ns()
+            seq = self._sync_seq + 1
+            self._sync_t[seq % _SYNC_RING] = t_ns
+            self._sync_seq = seq
+            net.bus.send(self._sync_msg)
         n = self.counters["syncs"]
         self.sync_sent_ns[n % DIAG_N] = t_ns
         self.counters["syncs"] = n + 1
+        return t_ns
 
     def prepare(self, sample_ns: int) -> None:
         """Send the SYNC of the sample at ``sample_ns`` now (once per deadline; never two within a quarter period)."""
@@ -608,7 +624,7 @@ class Cia402CanopenDrive(Drive):
             if now - self._sync_t[self._sync_seq % _SYNC_RING] < self.period_ns // 4:
                 return
             self._sync_deadline = sample_ns
-            self._send_sync(now)
+            self._send_sync()
         except Exception:  # noqa: BLE001 -- never raise in the loop
             self.counters["errors"] += 1
 
@@ -666,7 +682,7 @@ class Cia402CanopenDrive(Drive):
             if self._sync_seq == self._seq_at_last_read and self._reads_since_prepare > FALLBACK_AFTER_READS:
                 # no SYNC since the last read, from a caller that does not prepare: one now, for the next read
                 if mono - self._sync_t[self._sync_seq % _SYNC_RING] >= self.period_ns // 4:
-                    self._send_sync(mono)
+                    self._send_sync()
                     self.counters["fallback_syncs"] += 1
             self._seq_at_last_read = self._sync_seq
             return st
@@ -687,12 +703,15 @@ class Cia402CanopenDrive(Drive):
                 return st | _NON_FINITE
             s1, d1 = self._rpdo_structs[1]
             s2, d2 = self._rpdo_structs[2]
-            s1.pack_into(d1, 0, int(pm[0]), int(pm[1]), int(pm[2]))
-            s2.pack_into(d2, 0, int(pm[3]), int(pm[4]), int(pm[5]))
             net = self._net
             with net.send_lock:
-                net.bus.send(self._rpdo_msgs[1])
-                net.bus.send(self._rpdo_msgs[2])
+                s1.pack_into(d1, 0, int(pm[0]), int(pm[1]), int(pm[2]))
+                s2.pack_into(d2, 0, int(pm[3]), int(pm[4]), int(pm[5]))
+                if self._reads_since_prepare > FALLBACK_AFTER_READS:  # a caller that never prepares: now
+                    net.bus.send(self._rpdo_msgs[1])
+                    net.bus.send(self._rpdo_msgs[2])
+                else:  # they act at the next SYNC, and go out just before it (prepare), off the tick's path
+                    self._rpdo_pending = True
             self.write_ns[self._n_write % DIAG_N] = time.monotonic_ns()
             self._n_write += 1
             self.counters["writes"] = self._n_write
@@ -722,7 +741,7 @@ class Cia402CanopenDrive(Drive):
             if now - t0 > timeout:
                 return False
             if now >= next_sync:
-                self._send_sync(now)
+                self._send_sync()
                 next_sync = now + self.period_ns
             time.sleep(0.0001)
 
