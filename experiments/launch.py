@@ -40,7 +40,7 @@ from servo_loop.run_setup import RunConfig, RunSetup
 from servo_loop import options as run_limits
 from spm_model import OptionError
 
-from . import metrics
+from . import fieldbus_launch, metrics
 
 
 @dataclass(frozen=True)
@@ -182,6 +182,9 @@ def launch(opts: LaunchOptions, log=lambda s: print(s, file=sys.stderr), watch=N
     resident memory with it).
     """
     setup = RunSetup(opts)  # validates the trajectory (stroke), controller and drive options up front
+    fieldbus = fieldbus_launch.plan(opts.drive, opts.drive_options, int(round(setup.period_s * 1e9)), log)
+    if fieldbus is not None:  # --drive canopen: the run's own CAN bus, and the drive node as a third process
+        opts = fieldbus_launch.with_fieldbus_options(opts, fieldbus)
     run_dir = _run_dir(opts)
     run_dir.mkdir(parents=True, exist_ok=True)
     from protocol.messages import new_run_id
@@ -209,6 +212,7 @@ def launch(opts: LaunchOptions, log=lambda s: print(s, file=sys.stderr), watch=N
     with contextlib.ExitStack() as stack:
         _catch_signals(stack, interrupted)
         t_start = time.monotonic()
+        node = _start_drive_node(stack, fieldbus, run_dir, opts) if fieldbus is not None else None
         server = stack.enter_context(Child("dynamics_server", server_argv, run_dir))
         ready_s = server.wait_event("ready", opts.ready_timeout_s)
         if ready_s is None:
@@ -222,6 +226,8 @@ def launch(opts: LaunchOptions, log=lambda s: print(s, file=sys.stderr), watch=N
             raise RuntimeError(f"the servo did not become ready (see {run_dir}/servo.stderr)")
         launch_info["endpoints"] = {"dynamics_server": ready_s["endpoints"], "servo": ready_v["endpoints"]}
         launch_info["pids"] = {"dynamics_server": server.p.pid, "servo": servo.p.pid}
+        if node is not None:
+            launch_info["pids"]["drive_node"] = node.p.pid
         (run_dir / "launch.json").write_text(json.dumps(launch_info, indent=1) + "\n")
         session, control = _control_session(stack, ns, ready_s["endpoints"] + ready_v["endpoints"], opts.auth_file)
         if not _wait_liveliness(session, ns, timeout_s=10.0):
@@ -246,12 +252,47 @@ def launch(opts: LaunchOptions, log=lambda s: print(s, file=sys.stderr), watch=N
         rc_servo = servo.finish(15.0)
         _send(control, run_id, "shutdown", "run over")
         rc_server = server.finish(10.0)
+        rc_node = _stop_drive_node(node, fieldbus.reaction_s if rc_servo != 0 else 0.0) if node is not None else None
         summary = summarize_run(run_dir, setup, opts, rc_servo, rc_server, interrupted["sig"])
-        summary["left_running"] = [c.name for c in (server, servo) if c.group_alive()]
+        summary["left_running"] = [c.name for c in (server, servo, node) if c is not None and c.group_alive()]
+        if node is not None:
+            _fieldbus_summary(summary, run_dir, rc_node)
         (run_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=float) + "\n")
         if opts.plots and summary.get("ticks"):
             _plots(run_dir, summary, setup)
         return summary
+
+
+def _start_drive_node(stack: contextlib.ExitStack, fieldbus, run_dir: Path, opts: LaunchOptions) -> Child:
+    """The run's CAN bus (its namespace, removed last) and the drive node on it, ready (``--drive canopen``)."""
+    stack.enter_context(fieldbus.bus())
+    node = stack.enter_context(Child("drive_node", fieldbus.node_argv(run_dir, opts.disturbance, opts.payload_error),
+                                     run_dir))
+    if node.wait_event("ready", opts.ready_timeout_s) is None:
+        raise RuntimeError(f"the drive node did not become ready (see {run_dir}/drive_node.stderr)")
+    return node
+
+
+def _stop_drive_node(node: Child, reaction_s: float) -> int:
+    """After the servo (which disabled the drive and set the node pre-operational): SIGTERM, it records and exits.
+
+    ``reaction_s``: a servo that did not end cleanly left the node to its own reaction to a lost
+    master; it is given that long to take it (and record it) first.
+    """
+    if reaction_s > 0:
+        try:
+            node.p.wait(reaction_s)
+        except subprocess.TimeoutExpired:
+            pass
+    node.signal(signal.SIGTERM)
+    return node.finish(10.0)
+
+
+def _fieldbus_summary(summary: dict, run_dir: Path, rc_node) -> None:
+    """The summary's ``drive`` keys and the node's exit code (``experiments.fieldbus_launch``)."""
+    servo = json.loads((run_dir / "servo.json").read_text()) if (run_dir / "servo.json").exists() else {}
+    summary["exit_codes"]["drive_node"] = rc_node
+    summary["drive"] = fieldbus_launch.drive_summary(run_dir, servo.get("t0_ns"), summary.get("supervisor"))
 
 
 def _catch_signals(stack: contextlib.ExitStack, interrupted: dict) -> None:
