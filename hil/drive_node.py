@@ -187,6 +187,7 @@ class DriveNode:
         self._pdo_ready = False
         self._last_house_ns = None
         self._frames: dict[tuple[int, int], int] = {}  # (COB-ID, DLC) -> frames heard since the first SYNC
+        self._sent_at_first_sync: dict[tuple[int, int], int] = {}
         self._reacting = False
         self._reaction_t = 0
         self.stalls = 0
@@ -297,7 +298,7 @@ class DriveNode:
         node = self.node
         node.tpdo.read()
         node.rpdo.read()
-        for m in node.tpdo.map.values():  # our own TPDOs come back on the multicast bus: ignore them
+        for m in node.tpdo.map.values():  # our own TPDOs, should a bus give them back: ignore them
             if m.enabled and m.cob_id in self.network.subscribers:
                 try:
                     self.network.unsubscribe(m.cob_id, m.on_message)
@@ -372,6 +373,7 @@ class DriveNode:
         self._last_sync_ns = t
         if self._t_first_sync is None:
             self._t_first_sync = t
+            self._sent_at_first_sync = dict(getattr(self.bus, "sent_frames", {}))
         if self._sync_lost:
             self._sync_lost = False
             self._event("sync_back", sync_count=self.sync_count)
@@ -562,18 +564,24 @@ class DriveNode:
     def bus_report(self) -> dict:
         """The frames this node heard on the bus from its first SYNC on, per cycle, and the load they make.
 
-        On udp_multicast every frame comes back to every socket, the node's own TPDOs too, so this
-        is the whole bus. Bits per frame are worst-case stuffed (``mapping.frame_bits``).
+        The frames heard (the master's) and, on the duplex udp_multicast bus, the node's own as its
+        bus counts them sent: the whole bus. Bits per frame are worst-case stuffed
+        (``mapping.frame_bits``).
         """
         cycles = self.sync_count
         span_ns = (self._last_sync_ns - self._t_first_sync) if self._t_first_sync is not None and \
             self._last_sync_ns is not None else 0
-        frames = sum(self._frames.values())
-        bits = sum(M.frame_bits(dlc) * n for (cob, dlc), n in self._frames.items())
+        heard = dict(self._frames)
+        sent = getattr(self.bus, "sent_frames", None)  # a duplex bus: the node's own frames are not heard back
+        if sent is not None:
+            for key, n in sent.items():
+                heard[key] = heard.get(key, 0) + n - self._sent_at_first_sync.get(key, 0)
+        frames = sum(heard.values())
+        bits = sum(M.frame_bits(dlc) * n for (cob, dlc), n in heard.items())
         names = {0x080: "SYNC", 0x700: "heartbeat", 0x080 + self.cfg.node_id: "EMCY", 0x580: "SDO tx", 0x600: "SDO rx",
                  0x000: "NMT"}
         by = {}
-        for (cob, dlc), n in sorted(self._frames.items()):
+        for (cob, dlc), n in sorted(heard.items()):
             name = names.get(cob) or names.get(cob & 0x780) or ("PDO" if 0x180 <= cob < 0x580 else "other")
             by[f"0x{cob:03X} {name} ({dlc} B)"] = n
         rate = self.cfg.transport.bitrate_bps
@@ -642,7 +650,7 @@ def serve(cfg: NodeConfig) -> int:
             raise T.TransportSetupError(f"cannot run the drive node at SCHED_FIFO {rt_priority}: {e.strerror}") from None
     if cfg.run_dir:
         Path(cfg.run_dir).mkdir(parents=True, exist_ok=True)
-    bus = T.open_bus(cfg.transport)
+    bus = T.open_bus(cfg.transport, side="node")
     node = None
     try:
         node = DriveNode(cfg, bus)

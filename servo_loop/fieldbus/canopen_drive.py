@@ -352,7 +352,7 @@ class Cia402CanopenDrive(Drive):
         from canopen.objectdictionary import ODVariable, ObjectDictionary
 
         cfg = self.cfg
-        bus = open_bus(cfg.transport)
+        bus = open_bus(cfg.transport, side="master")
         net = canopen.Network(bus)
         net.connect()
         try:

@@ -109,8 +109,8 @@ class TransportSpec:
         if self.netns is None:
             raise OptionError("netns", "none", "udp_multicast needs the project's own network namespace "
                                                       f"(e.g. {DEFAULT_NETNS}): its traffic never leaves it")
-        if isinstance(self.port, bool) or not (isinstance(self.port, int) and 1024 <= self.port <= 65535):
-            raise OptionError("port", self.port, "must be a UDP port in [1024, 65535]")
+        if isinstance(self.port, bool) or not (isinstance(self.port, int) and 1024 <= self.port <= 65534):
+            raise OptionError("port", self.port, "must be a UDP port in [1024, 65534] (the node answers on port + 1)")
 
     def _check_socketcan(self):
         if not _IFNAME_RE.match(self.channel):
@@ -328,13 +328,63 @@ def inside_namespace(name: str):
 
 
 # ====================================================================== the bus
-def open_bus(spec: TransportSpec, **kwargs):
+SIDES = ("master", "node")
+_DUPLEX = None
+
+
+def _duplex_bus_class():
+    """``DuplexBus``: two python-can udp_multicast buses, one to send on and one to receive from (made once)."""
+    global _DUPLEX
+    if _DUPLEX is None:
+        import can
+
+        class DuplexBus(can.BusABC):
+            """Sends on one udp_multicast port and receives on the other; python-can frames both.
+
+            On one multicast port every socket of the group gets every frame, its own too: the
+            master's receive thread took each of its own SYNCs and RPDOs back, under the GIL, at
+            ~50 us a frame (measured 2026-12-16). With the directions on two ports each side hears
+            only the other's frames, as a CAN controller does not report its own.
+            """
+
+            def __init__(self, tx, rx, channel):
+                self._tx, self._rx = tx, rx
+                self.channel_info = f"udp_multicast duplex {channel}"
+                self.sent_frames: dict[tuple[int, int], int] = {}  # (COB-ID, DLC) -> frames sent: the other half
+                super().__init__(channel=channel)
+
+            def send(self, msg, timeout=None):
+                self._tx.send(msg, timeout)
+                key = (msg.arbitration_id, msg.dlc)
+                self.sent_frames[key] = self.sent_frames.get(key, 0) + 1
+
+            def _recv_internal(self, timeout):
+                return self._rx._recv_internal(timeout)
+
+            def fileno(self):
+                return self._rx.fileno()
+
+            def shutdown(self):
+                super().shutdown()
+                self._tx.shutdown()
+                self._rx.shutdown()
+
+        _DUPLEX = DuplexBus
+    return _DUPLEX
+
+
+def open_bus(spec: TransportSpec, side: str | None = None, **kwargs):
     """A python-can bus for ``spec`` (``can`` imported here, so ``servo_loop`` needs no extra).
 
     ``udp_multicast``: the socket is created inside ``spec.netns``, which must exist and be
-    confined (:func:`confinement_problem`), and this is checked from inside it as well. Raises
+    confined (:func:`confinement_problem`), and this is checked from inside it as well. With a
+    ``side`` (``master`` or ``node``) the two directions use two ports: the master sends on
+    ``port`` and receives on ``port + 1``, the node the other way round (:func:`_duplex_bus_class`);
+    without one (a bus monitor, a benchmark) one socket sends and receives on ``port``. Raises
     :class:`TransportSetupError` when it cannot be set up.
     """
+    if side is not None and side not in SIDES:
+        raise OptionError("side", side, f"must be one of {', '.join(SIDES)} or None")
     try:
         import can
     except ImportError:
@@ -353,7 +403,17 @@ def open_bus(spec: TransportSpec, **kwargs):
             if problem:
                 raise TransportSetupError(f"refusing udp_multicast in network namespace {name}: {problem}")
             try:
-                return can.Bus(interface="udp_multicast", channel=spec.channel, port=spec.port, fd=False, **kwargs)
+                if side is None:
+                    return can.Bus(interface="udp_multicast", channel=spec.channel, port=spec.port, fd=False,
+                                   **kwargs)
+                ports = (spec.port, spec.port + 1) if side == "master" else (spec.port + 1, spec.port)
+                tx = can.Bus(interface="udp_multicast", channel=spec.channel, port=ports[0], fd=False, **kwargs)
+                try:
+                    rx = can.Bus(interface="udp_multicast", channel=spec.channel, port=ports[1], fd=False, **kwargs)
+                except BaseException:
+                    tx.shutdown()
+                    raise
+                return _duplex_bus_class()(tx, rx, spec.channel)
             except (OSError, can.CanError) as e:
                 raise TransportSetupError(f"cannot open udp_multicast {spec.channel} in {name}: {e}") from None
     try:

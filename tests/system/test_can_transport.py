@@ -79,3 +79,23 @@ def test_a_namespace_with_another_interface_is_refused(netns):
     finally:
         subprocess.run(["ip", "link", "del", veth], capture_output=True)  # removes both ends
     assert T.namespace_exists(netns)  # create_namespace did not make it, so it did not remove it
+
+
+def test_the_master_and_the_node_each_hear_only_the_other(netns):
+    import can
+
+    T.create_namespace(netns)
+    spec = T.TransportSpec(netns=netns, port=43000 + secrets.randbelow(1000))
+    master, node = T.open_bus(spec, side="master"), T.open_bus(spec, side="node")
+    try:
+        master.send(can.Message(arbitration_id=0x080, data=b"", is_extended_id=False))
+        m = node.recv(2.0)
+        assert m is not None and m.arbitration_id == 0x080
+        assert master.recv(0.05) is None  # a CAN controller does not report its own frames
+        node.send(can.Message(arbitration_id=0x182, data=bytes(8), is_extended_id=False))
+        m = master.recv(2.0)
+        assert m is not None and m.arbitration_id == 0x182 and node.recv(0.05) is None
+        assert master.sent_frames == {(0x080, 0): 1} and node.sent_frames == {(0x182, 8): 1}
+    finally:
+        master.shutdown()
+        node.shutdown()
