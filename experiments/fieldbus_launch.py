@@ -37,8 +37,11 @@ NS_PREFIX = "spmcan-"
 #: What spm launch sets unless the options say otherwise: the drive node stands in for drive hardware, and
 #: it and the master's receive thread run at SCHED_FIFO 20 (both block between frames, so they cannot
 #: starve the machine). At normal priority on this shared 2-core VM the node handled its SYNCs 17 ms
-#: late at p50 (2026-12-16) and the loop, fed that old, went unstable within 0.1 s.
-LAUNCH_DEFAULTS = {"node_rt_priority": "20", "rx_priority": "20"}
+#: late at p50 (2026-12-16) and the loop, fed that old, went unstable within 0.1 s. And the node gets a
+#: CPU apart from the servo loop's (node_cpu=auto: the last CPU, the loop on CPU 0): at SCHED_FIFO it
+#: woke on each of the master's frames and preempted the sending loop, whose prepare (two RPDOs and the
+#: SYNC) then took 555 us at p50 instead of 66, and 6.5% of the reads were stale instead of 1.8%.
+LAUNCH_DEFAULTS = {"node_rt_priority": "20", "rx_priority": "20", "node_cpu": "auto"}
 NODE_RECORD = "drive_node_truth.f64"
 NODE_RECORD_META = "drive_node_truth.json"
 NODE_EVENTS = "drive_node_events.jsonl"
@@ -85,9 +88,18 @@ class FieldbusPlan:
                 "--rt-priority", str(self.cfg.node_rt_priority)]
         if self.spec.netns:
             argv += ["--netns", self.spec.netns]
+        if self.cfg.node_cpu is not None:
+            argv += ["--cpu", str(self.cfg.node_cpu)]
         if self.cfg.node_inject_at_s is not None:
             argv += ["--inject-at", repr(self.cfg.node_inject_at_s), "--inject-code", hex(self.cfg.node_inject_code)]
         return argv
+
+
+    def servo_env(self) -> dict | None:
+        """The servo's environment: its loop kept off the node's CPU (``SPM_SERVO_MAIN_CPU``), or None (inherit)."""
+        if self.cfg.node_cpu is None:
+            return None
+        return {**os.environ, "SPM_SERVO_MAIN_CPU": "1" if self.cfg.node_cpu == 0 else "0"}
 
 
 def remove_stale_namespaces() -> None:

@@ -220,7 +220,8 @@ def launch(opts: LaunchOptions, log=lambda s: print(s, file=sys.stderr), watch=N
         servo_argv = [py, "-m", "servo_loop", "--run-dir", str(run_dir)]
         for ep in ready_s["endpoints"]:
             servo_argv += ["--connect", ep]
-        servo = stack.enter_context(Child("servo", servo_argv, run_dir))
+        servo = stack.enter_context(Child("servo", servo_argv, run_dir,
+                                          env=fieldbus.servo_env() if fieldbus is not None else None))
         ready_v = servo.wait_event("ready", opts.ready_timeout_s)
         if ready_v is None:
             raise RuntimeError(f"the servo did not become ready (see {run_dir}/servo.stderr)")

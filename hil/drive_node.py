@@ -82,6 +82,7 @@ class NodeConfig:
     control: bool = False  # rig commands on standard input (tests)
     duration_s: float | None = None  # stop by itself after this long (None: until SIGTERM or quit)
     rt_priority: int = 0  # SCHED_FIFO priority of the node's one thread (0: normal)
+    cpu: int | None = None  # the CPU the node runs on (None: any)
 
     def __post_init__(self):
         if isinstance(self.node_id, bool) or not (isinstance(self.node_id, int) and 1 <= self.node_id <= 127):
@@ -92,6 +93,10 @@ class NodeConfig:
             raise OptionError("--inject-at", self.inject_at_s, "must be seconds in [0, 86400]")
         if self.duration_s is not None and not (0 < self.duration_s <= 86400):
             raise OptionError("--duration", self.duration_s, "must be seconds in (0, 86400]")
+        n_cpu = os.cpu_count() or 1
+        if self.cpu is not None and (isinstance(self.cpu, bool) or not (isinstance(self.cpu, int)
+                                                                        and 0 <= self.cpu < n_cpu)):
+            raise OptionError("--cpu", self.cpu, f"must be a CPU number in [0, {n_cpu - 1}]")
         if isinstance(self.rt_priority, bool) or not (isinstance(self.rt_priority, int) and 0 <= self.rt_priority <= 99):
             raise OptionError("--rt-priority", self.rt_priority, "must be a SCHED_FIFO priority in [0, 99] (0: normal)")
         if not (-0.5 <= self.payload_error <= 1.0):
@@ -637,11 +642,14 @@ def config_from_args(a) -> NodeConfig:
                       payload_error=_number("--payload-error", a.payload_error),
                       inject_at_s=None if a.inject_at is None else _number("--inject-at", a.inject_at),
                       inject_code=code, control=a.control,
-                      duration_s=None if a.duration is None else _number("--duration", a.duration), rt_priority=prio)
+                      duration_s=None if a.duration is None else _number("--duration", a.duration), rt_priority=prio,
+                      cpu=None if a.cpu is None else _number("--cpu", a.cpu, int))
 
 
 def serve(cfg: NodeConfig) -> int:
     """Run a node until SIGTERM/SIGINT, ``quit`` or ``--duration``; prints one JSON ready line first."""
+    if cfg.cpu is not None:
+        os.sched_setaffinity(0, {cfg.cpu})
     rt_priority = cfg.rt_priority
     if rt_priority:
         try:

@@ -22,4 +22,5 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", default=None, help="stop by itself after this many seconds")
     p.add_argument("--rt-priority", default="0", help="SCHED_FIFO priority of the node (1..99; 0: normal, default). "
                    "The loop blocks in select between frames, so it cannot starve the machine")
+    p.add_argument("--cpu", default=None, help="run the node on this CPU only (default: wherever the kernel puts it)")
     p.add_argument("--control", action="store_true", help="read rig commands (reset, quit) on standard input")

@@ -169,7 +169,8 @@ BAD_VALUES: dict[tuple[str, str], list] = {
     ("launch", "--drive-option"): DRIVE_OPTION[:1] + [V("bitrate=500000", extra=("--drive", "canopen")),
                                                       V("node_id=0", expect="0", extra=("--drive", "canopen")),
                                                       V("interface=vcan", expect="vcan", extra=("--drive", "canopen")),
-                                                      V("heartbeat_ms=x", expect="x", extra=("--drive", "canopen"))],
+                                                      V("heartbeat_ms=x", expect="x", extra=("--drive", "canopen")),
+                                                      V("node_cpu=4096", expect="4096", extra=("--drive", "canopen"))],
     ("demo", "--drive"): DRIVE_SHORT,
     ("demo", "--drive-option"): DRIVE_OPTION[1:],
     ("servo", "--drive"): DRIVE_SHORT,
@@ -239,6 +240,7 @@ BAD_VALUES: dict[tuple[str, str], list] = {
     ("drive-node", "--inject-code"): ["0x10", "x"],
     ("drive-node", "--duration"): ["0", "x"],
     ("drive-node", "--rt-priority"): ["100", "x"],
+    ("drive-node", "--cpu"): ["x", "4096"],
     ("report", "--out"): ["x.txt", "{FIX}/dir.html", "{FIX}/a_file.txt/r.html"],
 }
 
