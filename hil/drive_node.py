@@ -8,7 +8,8 @@ quantisation, the force limit, the end stops), run on this process's own clock:
   effect, the encoders are latched (the plant integrated to the SYNC's arrival), the target
   torques received since the last SYNC are applied (as a synchronised drive does), TPDO1-3
   carry the positions and TPDO4-5 the statuswords when one changed;
-* between SYNCs the plant is integrated on this clock, so a quick stop ends by itself;
+* each SYNC integrates the plant up to the frame's arrival; when SYNCs stop (3 ms), the plant
+  runs on this clock by itself, so a quick stop or a fault reaction ends;
 * heartbeats are produced (0x1017, canopen's NmtSlave) and the master's consumed (0x1016);
 * faults (over-travel at the end stops, an injected following error) raise an EMCY with the
   CiA 402 code, and 0x603F holds it;
@@ -57,7 +58,8 @@ from .sim_drive import SimulatedDrive
 
 S, C = DriveState, DriveCommand
 OPERATIONAL, PRE_OPERATIONAL = 5, 127
-PLANT_LEAD_NS = 500_000  # keep the plant integrated to within this of now between SYNCs
+PLANT_LEAD_NS = 500_000  # without SYNCs, keep the plant integrated to within this of now
+PLANT_IDLE_NS = 3_000_000  # the plant runs by itself once it is this far behind now (no SYNC for 3 cycles)
 MAX_QUEUE_NS = 100_000_000  # a SYNC's kernel timestamp older than this is not believed (a clock step)
 WATCH_GAP_NS = 5_000_000  # the loop not running this long is a stall of this process: watchdogs pause
 RECV_TIMEOUT_S = 0.0005
@@ -458,6 +460,7 @@ class DriveNode:
         """The axes' own reaction to a lost master (0x6007): 1 fault (quick-stop ramp, brakes), 2 disable
         voltage, 3 quick stop, 0 nothing."""
         opt = getattr(self, "_abort_option", M.ABORT_FAULT)
+        self._sync_lost = self._hb_lost = True  # one master, one reaction: the other watchdog does not repeat it
         self._event("master_lost", why=why, at_ns=int(t), reaction=opt, state=self.sim.state.name,
                     brakes=self.sim.brakes_engaged, sync_count=self.sync_count)
         self._reacting = True
@@ -533,8 +536,11 @@ class DriveNode:
             self._injected_at_start = True
             self._inject_code = self.cfg.inject_code
         t_plant = sim.time_ns
-        if t_plant is not None and now - t_plant > PLANT_LEAD_NS:
-            sim.prepare(now - PLANT_LEAD_NS // 2)  # the plant on this clock between SYNCs
+        if t_plant is not None and now - t_plant > PLANT_IDLE_NS:
+            # no SYNC for a while (none yet, a lost master, a stopped one): the plant runs on this clock by
+            # itself, so that a quick stop or a fault reaction ends; while SYNCs come, each one integrates
+            # it up to the frame's arrival, exactly, where the encoders latch and the torques change
+            sim.prepare(now - PLANT_LEAD_NS // 2)
             self._check_faults()
 
     def run(self) -> int:
