@@ -46,7 +46,7 @@ from numba import njit
 from spm_model import OptionError, PlatformParams, SetupError
 from spm_model.argcheck import existing_file
 
-from ..drive import (Cia402StateMachine, Drive, DriveCommand, DriveRequest, DriveState,
+from ..drive import (PREPARE_MARGIN_NS, Cia402StateMachine, Drive, DriveCommand, DriveRequest, DriveState,
                      EncoderSample, FaultCode, PlantTruth, Status)
 from . import cia402 as X
 from . import mapping as M
@@ -72,6 +72,12 @@ WATCH_GAP_NS = 5_000_000
 # it once (a tick that overran) gets one stale read, and its next prepare sends the SYNC again. A SYNC
 # sent from every read as well would keep the prepare's from going out (two within a quarter period).
 FALLBACK_AFTER_READS = 8
+# A write with its tick's next deadline less than this away sends the SYNC itself: the loop prepares only a
+# deadline PREPARE_MARGIN_NS or more away, and the rest of its tick (the publish, the record) follows the
+# write. Under load (a wake-up 0.3 ms late and more in 17% of the ticks, 2026-12-16) those ticks had no
+# SYNC at all and their next read was stale.
+LATE_SYNC_NS = PREPARE_MARGIN_NS + 200_000
+MIN_ANSWER_NS = 100_000  # no TPDO answers a SYNC sent less than this before it (see _answered_seq)
 REPORT_NAME = "drive_canopen.json"  # the master's record in the run directory, written at close
 TIMES_NAME = "drive_canopen_times.npz"  # its SYNC and write times (ns, CLOCK_MONOTONIC)
 PRE_OPERATIONAL, OPERATIONAL = 127, 5
@@ -126,7 +132,8 @@ OPTIONS = {
     "node_id": "the six-axis device's node id (default 2)",
     "master_id": "the master's own node id, for its heartbeat (default 1)",
     "heartbeat_ms": "heartbeat period of node and master, ms (default 10)",
-    "heartbeat_misses": "heartbeats missed before the other side is lost (default 3: 30 ms)",
+    "heartbeat_misses": "the node's heartbeats missed before the master declares it lost (default 3: 30 ms)",
+    "master_timeout_ms": "the node declares the master lost after this long without its heartbeat (default 250)",
     "sync_loss_cycles": "the node's SYNC-loss reaction after this many missed cycles (0: off; default 250)",
     "command_timeout_ms": "how long a state-machine command waits for the statusword (default 50)",
     "quick_stop_decel_mps2": "the drive's quick-stop ramp, m/s^2 (0x6085; default 8)",
@@ -145,11 +152,15 @@ OPTIONS = {
 class CanopenDriveConfig:
     """The master's options (validated; ``from_options`` parses ``--drive-option`` strings).
 
-    Heartbeats: both the node and the master produce one every ``heartbeat_ms``; each side
-    declares the other lost after ``heartbeat_misses`` periods (the consumer time), counted
-    only while the watching side itself runs (see ``Cia402CanopenDrive.read``). The node's own
-    SYNC-loss reaction follows ``sync_loss_cycles`` missed cycles (written to the simulated
-    node's 0x2000:2; a real drive has its own, vendor-specific, setting).
+    Heartbeats: both the node and the master produce one every ``heartbeat_ms``. The master
+    declares the node lost after ``heartbeat_misses`` periods (3 x 10 ms: the servo must know at
+    once), counted only while the servo itself runs (see ``Cia402CanopenDrive.read``). The node
+    declares the master lost after ``master_timeout_ms`` (0x1016) and takes its own reaction,
+    as after ``sync_loss_cycles`` missed SYNCs (0x2000:2 of the simulated node; a real drive has
+    its own, vendor-specific, setting): both 250 ms by default, the simulated drive's watchdog,
+    longer than the supervisor's 150 ms of missed ticks, so that the drive does not stop a
+    servo through a stall the servo itself rides out (this VM's stalls of 13-49 ms of the servo
+    alone tripped a 30 ms consumer at the node; 2026-12-16).
     """
 
     transport: TransportSpec = field(default_factory=TransportSpec)
@@ -157,6 +168,7 @@ class CanopenDriveConfig:
     master_id: int = 1
     heartbeat_ms: int = 10
     heartbeat_misses: int = 3
+    master_timeout_ms: int = 250
     sync_loss_cycles: int = 250
     command_timeout_ms: int = 50
     period_ns: int = 1_000_000
@@ -174,6 +186,7 @@ class CanopenDriveConfig:
         for name, v, lo, hi in (("node_id", self.node_id, 1, 127), ("master_id", self.master_id, 1, 127),
                                 ("heartbeat_ms", self.heartbeat_ms, 1, 1000),
                                 ("heartbeat_misses", self.heartbeat_misses, 1, 1000),
+                                ("master_timeout_ms", self.master_timeout_ms, 0, 65535),
                                 ("sync_loss_cycles", self.sync_loss_cycles, 0, 65535),
                                 ("command_timeout_ms", self.command_timeout_ms, 5, 1000),
                                 ("period_ns", self.period_ns, 250_000, 100_000_000),
@@ -242,6 +255,7 @@ class CanopenDriveConfig:
                    master_id=_int(options, "master_id", 1, 1, 127),
                    heartbeat_ms=_int(options, "heartbeat_ms", 10, 1, 1000, "ms"),
                    heartbeat_misses=_int(options, "heartbeat_misses", 3, 1, 1000),
+                   master_timeout_ms=_int(options, "master_timeout_ms", 250, 0, 65535, "ms"),
                    sync_loss_cycles=_int(options, "sync_loss_cycles", 250, 0, 65535),
                    command_timeout_ms=_int(options, "command_timeout_ms", 50, 5, 1000, "ms"),
                    quick_stop_decel_mps2=_real(options, "quick_stop_decel_mps2", 8.0, 0.1, 100.0, "m/s^2"),
@@ -356,8 +370,8 @@ class Cia402CanopenDrive(Drive):
         self.sample_age_ns = np.zeros(DIAG_N, dtype=np.int64)  # read time minus the sample's SYNC, fresh reads
         self._n_age = 0
         self._n_write = 0
-        self.counters = {"syncs": 0, "fallback_syncs": 0, "sets": 0, "stale_reads": 0, "reads": 0, "writes": 0,
-                         "errors": 0}
+        self.counters = {"syncs": 0, "fallback_syncs": 0, "late_syncs": 0, "sets": 0, "stale_reads": 0, "reads": 0,
+                         "writes": 0, "errors": 0}
         self._truth = RingTruth(self, self.cfg.truth_ring) if self.cfg.truth_ring else None
 
     # ================================================================ connection and configuration
@@ -441,7 +455,8 @@ class Cia402CanopenDrive(Drive):
         cfg, node, act_q = self.cfg, self._node, self.metres_per_count
         node.nmt.state = "PRE-OPERATIONAL"
         self._ensure(M.HEARTBEAT_PRODUCER, 0, cfg.heartbeat_ms, "producer heartbeat time, ms")
-        self._ensure(M.HEARTBEAT_CONSUMER, 1, cfg.master_id << 16 | cfg.consumer_ms, "consumer heartbeat of the master")
+        self._ensure(M.HEARTBEAT_CONSUMER, 1, cfg.master_id << 16 | cfg.master_timeout_ms,
+                     "consumer heartbeat of the master")
         self._ensure(M.CYCLE_PERIOD, 0, cfg.period_ns // 1000, "communication cycle period, us")
         self._ensure(M.SYNC_COB_ID, 0, 0x80, "COB-ID SYNC")
         if M.SIM_CONTROL in node.object_dictionary:
@@ -484,14 +499,26 @@ class Cia402CanopenDrive(Drive):
         self._operational = True
 
     # ================================================================ notifier-thread callbacks
+    def _answered_seq(self, now_ns: int) -> int:
+        """The SYNC a TPDO arriving at ``now_ns`` answers: the newest sent at least ``MIN_ANSWER_NS`` before it.
+
+        A set late enough to arrive just after the next SYNC went out belongs to the one before
+        (no TPDO can follow its SYNC that fast: at 1 Mbit/s the SYNC and one 8-byte TPDO alone are
+        190 us of bits); taking the newest would stamp it a period too late.
+        """
+        seq = self._sync_seq
+        if seq > 1 and now_ns - self._sync_t[seq % _SYNC_RING] < MIN_ANSWER_NS:
+            return seq - 1
+        return seq
+
     def _on_positions(self, k: int, st: struct.Struct):
         def cb(m):
-            seq = self._sync_seq
+            seq = self._answered_seq(time.monotonic_ns())
             a, b = st.unpack_from(m.data)
             self._pend[2 * k] = a
             self._pend[2 * k + 1] = b
             self._tp_seq[k] = seq
-            if k == 2 and self._tp_seq[0] == seq and self._tp_seq[1] == seq:
+            if k == 2 and self._tp_seq[0] == seq and self._tp_seq[1] == seq and seq > self._done_seq:
                 self._done[seq & 1] = self._pend
                 self._done_seq = seq
                 n = self.counters["sets"]
@@ -726,7 +753,16 @@ class Cia402CanopenDrive(Drive):
                     net.bus.send(self._rpdo_msgs[2])
                 else:  # they act at the next SYNC, and go out just before it (prepare), off the tick's path
                     self._rpdo_pending = True
-            self.write_ns[self._n_write % DIAG_N] = time.monotonic_ns()
+            t_write = time.monotonic_ns()
+            self.write_ns[self._n_write % DIAG_N] = t_write
+            if self._rpdo_pending and self._sync_deadline > 0 and t_write > self._sync_deadline:
+                # a late tick: the loop will not prepare the next deadline (it is less than its margin away by
+                # then), so the torques and the SYNC go out now, for the next read
+                ahead = self._sync_deadline + -(-(t_write - self._sync_deadline) // self.period_ns) * self.period_ns
+                if ahead - t_write < LATE_SYNC_NS:
+                    self._sync_deadline = ahead
+                    self._send_sync()
+                    self.counters["late_syncs"] += 1
             self._n_write += 1
             self.counters["writes"] = self._n_write
             return st | _LIMITED if r else st
@@ -829,6 +865,7 @@ class Cia402CanopenDrive(Drive):
             "bits_per_cycle": round(b.bits_per_cycle, 1), "bus_load": round(b.load, 4),
             "peak_cycle_load": round(b.peak_cycle_load, 4),
             "heartbeat_ms": self.cfg.heartbeat_ms, "heartbeat_consumer_ms": self.cfg.consumer_ms,
+            "master_timeout_ms": self.cfg.master_timeout_ms, "sync_loss_cycles": self.cfg.sync_loss_cycles,
             "heartbeat_lost": self.heartbeat_lost > 0, "heartbeat_lost_at_ns": self.heartbeat_lost_at_ns,
             "heartbeat_silent_ms": self.heartbeat_silent_ms,
             "emcy": [{"t_ns": t, "code": f"0x{c:04X}", "register": f"0x{r:02X}", "fault": X.fault_from_code(c).name,
