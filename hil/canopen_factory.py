@@ -15,8 +15,9 @@ clock names each coming deadline to the drive while it waits, as ``ServoLoop`` d
 servo does: a sample is at most about one period old when read.
 
 Timeouts are this VM's: it stalls for 20-300 ms now and then, so the conformance factory
-gives the heartbeat consumers 50 misses of 10 ms and the node's SYNC-loss reaction 500 cycles,
-against the defaults (3 x 10 ms, 250 cycles) a run uses. A stall still makes a read stale.
+gives the master 50 missed heartbeats of 10 ms, and the node 500 ms for the master's heartbeat
+and 500 SYNC cycles, against the defaults a run uses (3 x 10 ms, 250 ms, 250 cycles): the suite
+checks the contract, not how this VM schedules. A stall still makes a read stale.
 """
 
 from __future__ import annotations
@@ -162,7 +163,9 @@ def _close_shared() -> None:
 
 #: What the conformance rig sets unless the options say otherwise: this VM's stalls (20-300 ms) must not
 #: look like a lost node or master to the suite's checks, which are about the contract, not the VM.
-RIG_DEFAULTS = {"heartbeat_misses": "50", "sync_loss_cycles": "500"}
+RIG_DEFAULTS = {"heartbeat_misses": "50", "master_timeout_ms": "500", "sync_loss_cycles": "500"}
+#: Where the conformance factory appends each test's timing evidence (stale reads, late wake-ups, slow TPDOs).
+TIMING_ENV = "SPM_CONFORMANCE_TIMING"
 #: Options naming a bus: with any of them the check runs against the device already on that bus (no rig).
 BUS_OPTIONS = ("interface", "channel", "netns", "port")
 
@@ -190,9 +193,24 @@ def conformance_node(options: dict | None = None):
         drive.sdo_write(M.SIM_CONTROL, M.SIM_INJECT_CODE, 0x8611)  # a following error, raised at the next SYNC
 
     inject = None if own_bus else inject_following_error
+    clock = PreparingClock(drive)
 
-    return DriveUnderTest(drive=drive, clock=PreparingClock(drive), inject_fault=inject, still_tolerance_counts=1,
-                          max_sample_age_ns=2 * cfg.period_ns)
+    def timing_record() -> None:
+        """With ``SPM_CONFORMANCE_TIMING=FILE``: how this test's bus and clock behaved, one JSON line (after close)."""
+        path = os.environ.get(TIMING_ENV)
+        if not path:
+            return
+        n = min(drive.counters["sets"], len(drive.tpdo_back_ns))
+        back = drive.tpdo_back_ns[:n]
+        line = {"test": os.environ.get("PYTEST_CURRENT_TEST", "").rsplit(" (", 1)[0], "reads": drive.counters["reads"],
+                "stale_reads": drive.counters["stale_reads"], "max_late_us": round(clock.max_late_ns * 1e-3, 1),
+                "tpdo_back_max_us": round(float(back.max()) * 1e-3, 1) if n else None,
+                "tpdo_back_over_700us": int((back > 700_000).sum())}
+        with open(path, "a") as f:
+            f.write(json.dumps(line) + "\n")
+
+    return DriveUnderTest(drive=drive, clock=clock, inject_fault=inject, still_tolerance_counts=1,
+                          max_sample_age_ns=2 * cfg.period_ns, teardown=timing_record)
 
 
 conformance_node.conformance_name = "conformance_node"

@@ -197,6 +197,7 @@ class PreparingClock:
         self._clock = RealClock(spin_us=DEFAULT_SPIN_US if spin_us is None else spin_us)
         self.drive = drive
         self.realtime = True
+        self.max_late_ns = 0  # the latest wake-up past a deadline still ahead when asked for (a stall shows here)
 
     def now_ns(self) -> int:
         return self._clock.now_ns()
@@ -207,9 +208,13 @@ class PreparingClock:
     def sleep_until(self, deadline_ns: int) -> int:
         from servo_loop.drive import PREPARE_MARGIN_NS
 
-        if deadline_ns - self._clock.now_ns() > PREPARE_MARGIN_NS:
+        now = self._clock.now_ns()
+        if deadline_ns - now > PREPARE_MARGIN_NS:
             self.drive.prepare(deadline_ns)
-        return self._clock.sleep_until(deadline_ns)
+        wake = self._clock.sleep_until(deadline_ns)
+        if deadline_ns > now:  # a deadline already past when asked for (after a long command) is no stall
+            self.max_late_ns = max(self.max_late_ns, wake - deadline_ns)
+        return wake
 
 
 def request_factory(make: Callable[..., Any], options: Mapping[str, str] | None = None,
