@@ -217,13 +217,23 @@ def drive_summary(run_dir: Path, t0_ns: int | None = None, supervisor: dict | No
     out["sync_jitter_us"] = _pct(np.abs(period - cycle_ns) * 1e-3)
     out["sample_age_us"] = {k: (rep.get("sample_age_us") or {}).get(k) for k in ("p50", "p99", "max")}
     times_p = run_dir / TIMES_NAME
+    twin = {}
     if times_p.exists() and t_sync.size:
         with np.load(times_p) as z:
-            delays = command_delays_ns(z["write_ns"], t_sync)
-        out["command_delay_us"] = _pct(delays * 1e-3)
+            writes, sent = z["write_ns"], z["sync_sent_ns"]
+        out["command_delay_us"] = _pct(command_delays_ns(writes, t_sync) * 1e-3)
+        # the delays --drive canopen-sim models, as measured here: the write to its SYNC's send, the send to
+        # the node's SYNC (where it latches and applies)
+        twin["sync_after_write_us"] = _pct(command_delays_ns(writes, sent) * 1e-3)
+        j = np.searchsorted(sent, t_sync, side="right") - 1
+        ok = j >= 0
+        twin["sync_to_node_us"] = _pct((t_sync[ok] - sent[j[ok]]) * 1e-3)
     else:
         out["command_delay_us"] = _pct([])
     out["tpdo_back_us"] = {k: (rep.get("tpdo_back_us") or {}).get(k) for k in ("p50", "p99", "max")}
+    if twin:
+        twin["tpdo_back_us"] = out["tpdo_back_us"]
+        out["twin_timing_us"] = twin  # the p50s are --drive-option settings of --drive canopen-sim
     out["node_sync_queue_us"] = _pct(node.get("queue_us", np.zeros(0)))
     out["node_answer_us"] = _pct(node.get("answer_us", np.zeros(0)) * 1.0)
     bus_p = run_dir / NODE_BUS

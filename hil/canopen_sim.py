@@ -33,7 +33,7 @@ import numpy as np
 from servo_loop.drive import (N_AXES, Drive, DriveCommand, DriveRequest, DriveState, EncoderSample, FaultCode,
                               PlantTruth, Status)
 from servo_loop.fieldbus import mapping as M
-from servo_loop.fieldbus.canopen_drive import FALLBACK_AFTER_READS, clip_to_permille
+from servo_loop.fieldbus.canopen_drive import FALLBACK_AFTER_READS, LATE_SYNC_NS, clip_to_permille
 from spm_model import OptionError
 
 from .factory import make_drive as make_simulated
@@ -162,7 +162,7 @@ class CanopenTwinDrive(Drive):
         self._t_last = None  # the latest time any call named (the SYNC of a prepare follows the tick's write)
         self._latch = EncoderSample()
         self._truth = TwinTruth(self)
-        self.counters = {"syncs": 0, "fallback_syncs": 0, "stale_reads": 0}
+        self.counters = {"syncs": 0, "fallback_syncs": 0, "late_syncs": 0, "stale_reads": 0}
 
     # ---------------------------------------------------------------- the SYNC and its answer
     def _sync(self, t_sync: int) -> None:
@@ -269,6 +269,14 @@ class CanopenTwinDrive(Drive):
             return st | _NON_FINITE
         np.multiply(self._permille, self._rated_n / 1000.0, out=self._pending)  # what the node receives
         self._has_pending = True
+        if self._sync_deadline > 0 and now_ns > self._sync_deadline:
+            # a late tick (a replayed one): the loop will not prepare the next deadline, so the master sends
+            # the torques and the SYNC from this write, as the real one does
+            ahead = self._sync_deadline + -(-(now_ns - self._sync_deadline) // self.period_ns) * self.period_ns
+            if ahead - now_ns < LATE_SYNC_NS:
+                self._sync_deadline = ahead
+                self._sync(now_ns)
+                self.counters["late_syncs"] += 1
         return st | _LIMITED if r else st
 
     def command(self, cmd: DriveCommand, now_ns: int) -> Status:
