@@ -355,17 +355,3 @@ class PreparingVirtualClock:
             self.drive.prepare(deadline_ns)
         return self._clock.sleep_until(deadline_ns)
 
-
-def conformance_twin():
-    """The conformance factory of the twin (``spm drive-check --drive canopen-sim``): virtual time, deterministic."""
-    from spm_model import default_params
-
-    from .conformance import DriveUnderTest
-
-    drive = make_drive(DriveRequest(params=default_params(), disturbance="none", realtime=False))
-    return DriveUnderTest(drive=drive, clock=PreparingVirtualClock(drive, start_ns=5_000_000_000),
-                          inject_fault=drive.inject_fault, still_tolerance_counts=0,
-                          max_sample_age_ns=2 * drive.period_ns)
-
-
-conformance_twin.conformance_name = "canopen-sim"

@@ -286,10 +286,19 @@ def simulated_drive() -> DriveUnderTest:
 SIMULATED_KNOWN_DEVIATIONS: dict[str, str] = {}  # none left: the three reported were fixed in hil/
 
 def canopen_twin() -> DriveUnderTest:
-    """The built-in ``canopen-sim`` drive: the simulated drive behind the CANopen timing, virtual time."""
-    from .canopen_sim import conformance_twin
+    """The built-in ``canopen-sim`` drive: the simulated drive behind the CANopen timing, virtual time, deterministic.
 
-    return conformance_twin()
+    Its clock names each deadline to the drive while it "waits" (``PreparingVirtualClock``, as
+    ``ServoLoop`` does): the twin's SYNC goes out there. A sample is about a period old when read.
+    """
+    from servo_loop.drive import DriveRequest
+
+    from .canopen_sim import PreparingVirtualClock, make_drive
+
+    drive = make_drive(DriveRequest(params=default_params(), disturbance="none", realtime=False))
+    return DriveUnderTest(drive=drive, clock=PreparingVirtualClock(drive, start_ns=5_000_000_000),
+                          inject_fault=drive.inject_fault, still_tolerance_counts=0,
+                          max_sample_age_ns=2 * drive.period_ns)
 
 
 BUILTIN_FACTORIES: dict[str, FactorySpec] = {

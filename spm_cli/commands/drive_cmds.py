@@ -9,7 +9,7 @@ from ..run_args import _number
 
 #: What ``spm drive-check --drive NAME`` runs: each built-in drive's conformance factory.
 CONFORMANCE = {"simulated": "hil.conformance:simulated_drive", "canopen": "hil.canopen_factory:conformance_node",
-               "canopen-sim": "hil.canopen_sim:conformance_twin"}
+               "canopen-sim": "hil.conformance:canopen_twin"}
 
 SUITE_MODULE = '''"""spm drive-check's conformance module (generated): the suite of hil.conformance over one factory."""
 import hil.conformance as _c

@@ -115,7 +115,8 @@ def test_the_servo_allocates_no_snapshot_per_received_one():
                                                                                            "G", "J")}
 
     def live_snapshots():
-        return sum(isinstance(o, DynamicsSnapshot) for o in gc.get_objects())
+        # by type: an object whose attribute access raises (canopen's placeholder network, once imported) is no snapshot
+        return sum(issubclass(type(o), DynamicsSnapshot) for o in gc.get_objects())
 
     n0 = live_snapshots()
     tracemalloc.start()

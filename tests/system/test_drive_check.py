@@ -11,10 +11,10 @@ from hil.conformance import DriveUnderTest
 from hil.plant import Plant
 from servo_loop.clock import VirtualClock
 
-from .test_conformance_checks import UnclippedDrive
+from tests.unit.test_conformance_checks import UnclippedDrive
 
 REPO = Path(__file__).resolve().parents[2]
-FACTORY = "tests.unit.test_drive_check:unclipped"
+FACTORY = "tests.system.test_drive_check:unclipped"
 
 
 def unclipped() -> DriveUnderTest:
