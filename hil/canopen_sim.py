@@ -50,9 +50,11 @@ _EVENTS = 4  # SYNCs in flight at once (a prepare's and a read's fallback, at mo
 
 #: The twin's settings (``--drive-option KEY=VALUE``), their defaults and what they mean.
 OPTIONS = {
-    "sync_after_write_us": (120.0, "the SYNC goes out this long after the tick's write (us)"),
-    "sync_to_node_us": (60.0, "SYNC sent -> the node latches the encoders and applies the torques (us)"),
-    "tpdo_back_us": (330.0, "SYNC sent -> the TPDO set complete at the master (us)"),
+    # defaults: the p50s of two 10 s spm launch --drive canopen runs (2026-12-16, load average 2.9-3.2,
+    # drive.twin_timing_us of their summaries: 140/131, 8.8/9.1, 386/386 us)
+    "sync_after_write_us": (140.0, "the SYNC goes out this long after the tick's write (us)"),
+    "sync_to_node_us": (9.0, "SYNC sent -> the node latches the encoders and applies the torques (us)"),
+    "tpdo_back_us": (390.0, "SYNC sent -> the TPDO set complete at the master (us)"),
     "bitrate": (1_000_000, "bit rate (bit/s) whose bus load is checked, as --drive canopen does"),
     "heartbeat_ms": (10, "heartbeat period of node and master (ms), for the bus load"),
 }

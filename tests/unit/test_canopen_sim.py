@@ -121,7 +121,7 @@ def test_spm_simulate_with_the_twin_is_deterministic_and_reports_its_timing(tmp_
             assert np.array_equal(c1[name], c2[name], equal_nan=True), name
     assert s1["rms_error"] == s2["rms_error"]
     drv = s1["drive"]
-    assert drv["name"] == "canopen-sim" and drv["tpdo_back_us"] == 330.0 and drv["bus_load"] == pytest.approx(0.703)
+    assert drv["name"] == "canopen-sim" and drv["tpdo_back_us"] == 390.0 and drv["bus_load"] == pytest.approx(0.703)
     assert drv["syncs"] >= 500 and drv["stale_reads"] == 0 and drv["fallback_syncs"] == 0
 
 
