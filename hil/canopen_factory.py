@@ -145,11 +145,11 @@ class Rig:
 _RIG: Rig | None = None
 
 
-def shared_rig(node_id: int = 2, rt_priority: int = RT_PRIORITY) -> Rig:
-    """The process's one conformance rig (started on first use, stopped at exit)."""
+def shared_rig(node_id: int = 2, rt_priority: int = RT_PRIORITY, cpu: int | None = None) -> Rig:
+    """The process's one conformance rig (started on first use, stopped at exit); ``cpu``: the node's CPU."""
     global _RIG
     if _RIG is None:
-        _RIG = Rig(node_id=node_id, rt_priority=rt_priority)
+        _RIG = Rig(node_id=node_id, rt_priority=rt_priority, extra_args=() if cpu is None else ("--cpu", str(cpu)))
         atexit.register(_close_shared)
     return _RIG
 
@@ -163,7 +163,14 @@ def _close_shared() -> None:
 
 #: What the conformance rig sets unless the options say otherwise: this VM's stalls (20-300 ms) must not
 #: look like a lost node or master to the suite's checks, which are about the contract, not the VM.
-RIG_DEFAULTS = {"heartbeat_misses": "50", "master_timeout_ms": "500", "sync_loss_cycles": "500"}
+RIG_DEFAULTS = {"heartbeat_misses": "50", "master_timeout_ms": "500", "sync_loss_cycles": "500",
+                # the node on a CPU of its own (the last), as spm launch runs it: at SCHED_FIFO on the harness's CPU
+                # it preempts the harness's prepare at every frame (stale reads in 3,000 ticks: 1-10 against 19-29,
+                # 2026-12-16, load average 2.4)
+                "node_cpu": "auto"}
+#: The harness thread's SCHED_FIFO priority during a conformance test against the rig (0: none), and its spin.
+HARNESS_PRIORITY = int(os.environ.get("SPM_CANOPEN_HARNESS_PRIORITY", "10"))
+HARNESS_SPIN_US = 300.0
 #: Where the conformance factory appends each test's timing evidence (stale reads, late wake-ups, slow TPDOs).
 TIMING_ENV = "SPM_CONFORMANCE_TIMING"
 #: Options naming a bus: with any of them the check runs against the device already on that bus (no rig).
@@ -184,7 +191,7 @@ def conformance_node(options: dict | None = None):
     own_bus = any(k in opts for k in BUS_OPTIONS)
     cfg = CanopenDriveConfig.from_options(opts)
     if not own_bus:
-        rig = shared_rig(cfg.node_id, int(opts.get("node_rt_priority", RT_PRIORITY)))
+        rig = shared_rig(cfg.node_id, int(opts.get("node_rt_priority", RT_PRIORITY)), cfg.node_cpu)
         rig.reset()
         cfg = dataclasses.replace(cfg, transport=rig.spec, truth_ring=rig.ring)
     drive = Cia402CanopenDrive(default_params(), cfg)
@@ -193,10 +200,24 @@ def conformance_node(options: dict | None = None):
         drive.sdo_write(M.SIM_CONTROL, M.SIM_INJECT_CODE, 0x8611)  # a following error, raised at the next SYNC
 
     inject = None if own_bus else inject_following_error
-    clock = PreparingClock(drive)
+    # The harness stands in for the servo loop, and on this shared VM the other users' processes kept its
+    # spinning thread off the CPU for 1.5-5 ms in most 40-tick checks (2026-12-16, load average 2-5):
+    # at SCHED_FIFO (below the node's and the receive thread's) it sleeps to 0.3 ms before each
+    # deadline, then spins, as the servo's --rt does. The priority is the test thread's for this test only.
+    prio = HARNESS_PRIORITY if os.geteuid() == 0 else 0
+    before = None
+    if prio:
+        try:
+            before = os.sched_getscheduler(0), os.sched_getparam(0)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        except OSError:
+            before = None
+    clock = PreparingClock(drive, spin_us=HARNESS_SPIN_US if before is not None else None)
 
     def timing_record() -> None:
         """With ``SPM_CONFORMANCE_TIMING=FILE``: how this test's bus and clock behaved, one JSON line (after close)."""
+        if before is not None:
+            os.sched_setscheduler(0, before[0], before[1])  # the test thread back to its own scheduling
         path = os.environ.get(TIMING_ENV)
         if not path:
             return
@@ -205,7 +226,9 @@ def conformance_node(options: dict | None = None):
         line = {"test": os.environ.get("PYTEST_CURRENT_TEST", "").rsplit(" (", 1)[0], "reads": drive.counters["reads"],
                 "stale_reads": drive.counters["stale_reads"], "max_late_us": round(clock.max_late_ns * 1e-3, 1),
                 "tpdo_back_max_us": round(float(back.max()) * 1e-3, 1) if n else None,
-                "tpdo_back_over_700us": int((back > 700_000).sum())}
+                "tpdo_back_over_700us": int((back > 700_000).sum()),
+                "unanswered_syncs": drive.counters["unanswered_syncs"],  # no answer within 3 ms
+                "stale_awaiting_answer": drive.counters["stale_awaiting_answer"]}  # stale, its SYNC sent
         with open(path, "a") as f:
             f.write(json.dumps(line) + "\n")
 

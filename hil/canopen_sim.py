@@ -160,6 +160,7 @@ class CanopenTwinDrive(Drive):
         self._returned_slot = -1
         self._seq_at_last_read = 0
         self._reads_since_prepare = FALLBACK_AFTER_READS + 1
+        self._on_grid = False
         self._sync_deadline = -1
         self._t_last = None  # the latest time any call named (the SYNC of a prepare follows the tick's write)
         self._latch = EncoderSample()
@@ -215,6 +216,7 @@ class CanopenTwinDrive(Drive):
         self._reads_since_prepare = 0
         if not self._opened or sample_ns <= self._sync_deadline or self._t_last is None:
             return
+        self._on_grid = self._sync_deadline > 0 and (sample_ns - self._sync_deadline) % self.period_ns == 0
         # never two SYNCs within a quarter period (the master's rule): in virtual time, where commands
         # take no time, the SYNC then goes out as soon as the rule allows, if that is before the deadline
         # the loop waits for ``sample_ns`` once the previous deadline has passed: the SYNC follows the later of
@@ -271,7 +273,7 @@ class CanopenTwinDrive(Drive):
             return st | _NON_FINITE
         np.multiply(self._permille, self._rated_n / 1000.0, out=self._pending)  # what the node receives
         self._has_pending = True
-        if self._sync_deadline > 0 and now_ns > self._sync_deadline:
+        if self._on_grid and now_ns > self._sync_deadline:
             # a late tick (a replayed one): the loop will not prepare the next deadline, so the master sends
             # the torques and the SYNC from this write, as the real one does
             ahead = self._sync_deadline + -(-(now_ns - self._sync_deadline) // self.period_ns) * self.period_ns

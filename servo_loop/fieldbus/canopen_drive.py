@@ -75,9 +75,12 @@ FALLBACK_AFTER_READS = 8
 # A write with its tick's next deadline less than this away sends the SYNC itself: the loop prepares only a
 # deadline PREPARE_MARGIN_NS or more away, and the rest of its tick (the publish, the record) follows the
 # write. Under load (a wake-up 0.3 ms late and more in 17% of the ticks, 2026-12-16) those ticks had no
-# SYNC at all and their next read was stale.
+# SYNC at all and their next read was stale. Only for a caller whose deadlines lie on a grid of periods
+# (ServoLoop's): of one whose next deadline follows its late wake-up (the conformance harness) the write
+# cannot tell the next deadline, and an early SYNC would be answered after the read.
 LATE_SYNC_NS = PREPARE_MARGIN_NS + 200_000
-MIN_ANSWER_NS = 100_000  # no TPDO answers a SYNC sent less than this before it (see _answered_seq)
+ANSWER_TIMEOUT_NS = 3_000_000  # a SYNC unanswered this long is taken as lost (see _answered_seq)
+CLOSE_TIMEOUT_MS = 500  # close waits this long for the disable before the node goes pre-operational
 REPORT_NAME = "drive_canopen.json"  # the master's record in the run directory, written at close
 TIMES_NAME = "drive_canopen_times.npz"  # its SYNC and write times (ns, CLOCK_MONOTONIC)
 PRE_OPERATIONAL, OPERATIONAL = 127, 5
@@ -345,9 +348,12 @@ class Cia402CanopenDrive(Drive):
         self._seq_at_last_read = 0
         self._reads_since_prepare = FALLBACK_AFTER_READS + 1  # until the caller shows that it prepares
         self._rpdo_pending = False  # torques written, to go out before the next SYNC
+        self._on_grid = False  # the caller's deadlines are a whole number of periods apart (see prepare)
         self.last_sample_sync_ns = 0
         # the position set: pending per TPDO, then a double buffer of complete sets
         self._tp_seq = [-1, -1, -1]
+        self._set_seq = 0  # the SYNC the set being received answers
+        self._answer_next = 1  # the oldest SYNC not answered yet
         self._pend = np.zeros(M.N_AXES, dtype=np.int64)
         self._done = np.zeros((2, M.N_AXES), dtype=np.int64)
         self._done_seq = -1
@@ -370,8 +376,8 @@ class Cia402CanopenDrive(Drive):
         self.sample_age_ns = np.zeros(DIAG_N, dtype=np.int64)  # read time minus the sample's SYNC, fresh reads
         self._n_age = 0
         self._n_write = 0
-        self.counters = {"syncs": 0, "fallback_syncs": 0, "late_syncs": 0, "sets": 0, "stale_reads": 0, "reads": 0,
-                         "writes": 0, "errors": 0}
+        self.counters = {"syncs": 0, "fallback_syncs": 0, "late_syncs": 0, "sets": 0, "unanswered_syncs": 0,
+                         "stale_reads": 0, "stale_awaiting_answer": 0, "reads": 0, "writes": 0, "errors": 0}
         self._truth = RingTruth(self, self.cfg.truth_ring) if self.cfg.truth_ring else None
 
     # ================================================================ connection and configuration
@@ -500,20 +506,26 @@ class Cia402CanopenDrive(Drive):
 
     # ================================================================ notifier-thread callbacks
     def _answered_seq(self, now_ns: int) -> int:
-        """The SYNC a TPDO arriving at ``now_ns`` answers: the newest sent at least ``MIN_ANSWER_NS`` before it.
+        """The SYNC the set whose first TPDO arrives at ``now_ns`` answers: the oldest not answered yet.
 
-        A set late enough to arrive just after the next SYNC went out belongs to the one before
-        (no TPDO can follow its SYNC that fast: at 1 Mbit/s the SYNC and one 8-byte TPDO alone are
-        190 us of bits); taking the newest would stamp it a period too late.
+        The node answers every SYNC, in order, with TPDO1-3, so the sets answer the SYNCs in the
+        order they were sent; one that arrives after the next SYNC went out belongs to the one
+        before (taking the newest SYNC stamped it a period too late). A SYNC left unanswered for
+        ``ANSWER_TIMEOUT_NS`` is taken as lost, so that one lost answer does not shift the rest.
         """
-        seq = self._sync_seq
-        if seq > 1 and now_ns - self._sync_t[seq % _SYNC_RING] < MIN_ANSWER_NS:
-            return seq - 1
-        return seq
+        seq = self._answer_next
+        newest = self._sync_seq
+        while seq < newest and now_ns - self._sync_t[seq % _SYNC_RING] > ANSWER_TIMEOUT_NS:
+            seq += 1
+            self.counters["unanswered_syncs"] += 1
+        return min(max(seq, 1), newest)
 
     def _on_positions(self, k: int, st: struct.Struct):
         def cb(m):
-            seq = self._answered_seq(time.monotonic_ns())
+            now = time.monotonic_ns()
+            if k == 0:
+                self._set_seq = self._answered_seq(now)
+            seq = self._set_seq
             a, b = st.unpack_from(m.data)
             self._pend[2 * k] = a
             self._pend[2 * k + 1] = b
@@ -521,8 +533,9 @@ class Cia402CanopenDrive(Drive):
             if k == 2 and self._tp_seq[0] == seq and self._tp_seq[1] == seq and seq > self._done_seq:
                 self._done[seq & 1] = self._pend
                 self._done_seq = seq
+                self._answer_next = seq + 1
                 n = self.counters["sets"]
-                self.tpdo_back_ns[n % len(self.tpdo_back_ns)] = time.monotonic_ns() - self._sync_t[seq % _SYNC_RING]
+                self.tpdo_back_ns[n % len(self.tpdo_back_ns)] = now - self._sync_t[seq % _SYNC_RING]
                 self.counters["sets"] = n + 1
         return cb
 
@@ -627,7 +640,9 @@ class Cia402CanopenDrive(Drive):
             if self._operational and not self._comm_lost and self.state not in (
                     S.SWITCH_ON_DISABLED, S.FAULT, S.FAULT_REACTION_ACTIVE, S.NOT_READY_TO_SWITCH_ON):
                 self._send_controlword(X.controlword(C.DISABLE_VOLTAGE))
-                self._wait_for((S.SWITCH_ON_DISABLED,))
+                # longer than a command may take: an axis still enabled when the node goes pre-operational
+                # takes its fault reaction (the master left), and the next open would find it in FAULT
+                self._wait_for((S.SWITCH_ON_DISABLED,), max(CLOSE_TIMEOUT_MS, self.cfg.command_timeout_ms))
             if self._node is not None:
                 self._node.nmt.state = "PRE-OPERATIONAL"
         except Exception:  # noqa: BLE001
@@ -661,6 +676,10 @@ class Cia402CanopenDrive(Drive):
             self._reads_since_prepare = 0
             if not self._operational or sample_ns <= self._sync_deadline:
                 return
+            # deadlines a whole number of periods apart: a loop on absolute deadlines (ServoLoop's t0 + k P),
+            # whose next deadline a late write can tell (see write)
+            last = self._sync_deadline
+            self._on_grid = last > 0 and (sample_ns - last) % self.period_ns == 0
             now = time.monotonic_ns()
             if now - self._sync_t[self._sync_seq % _SYNC_RING] < self.period_ns // 4:
                 return
@@ -693,6 +712,8 @@ class Cia402CanopenDrive(Drive):
             if seq <= self._returned_seq:
                 st |= _STALE
                 self.counters["stale_reads"] += 1
+                if self._sync_seq != self._seq_at_last_read:
+                    self.counters["stale_awaiting_answer"] += 1  # a SYNC went out for it; its TPDOs were not back
             else:
                 raw = self._raw
                 raw[:] = self._done[seq & 1]
@@ -755,7 +776,7 @@ class Cia402CanopenDrive(Drive):
                     self._rpdo_pending = True
             t_write = time.monotonic_ns()
             self.write_ns[self._n_write % DIAG_N] = t_write
-            if self._rpdo_pending and self._sync_deadline > 0 and t_write > self._sync_deadline:
+            if self._rpdo_pending and self._on_grid and t_write > self._sync_deadline:
                 # a late tick: the loop will not prepare the next deadline (it is less than its margin away by
                 # then), so the torques and the SYNC go out now, for the next read
                 ahead = self._sync_deadline + -(-(t_write - self._sync_deadline) // self.period_ns) * self.period_ns

@@ -4,10 +4,11 @@ The suite runs in a subprocess under ``SPM_DRIVE_FACTORY=hil.canopen_factory:con
 (a namespace and a node process of its own, ``hil.canopen_factory``), so that its real-time
 checks run as a user's would. The factory writes each test's timing evidence
 (``SPM_CONFORMANCE_TIMING``): the latest wake-up past its deadline and how many TPDO sets came
-back too late to be read. A failed check is run again (twice at most) only when that evidence
-shows this VM spoiled it: a stall (a wake-up more than 5 ms late), or TPDOs that came back
-after the next deadline's read, so that no drive could have had a new sample. Any other
-failure, and one that fails three times, fails here with the suite's message and the evidence.
+back too late to be read. A failed check is run again (three times at most) only when that evidence
+shows this VM spoiled it (``_spoiled_by``: the harness missing a deadline, TPDOs that came back
+after the next deadline's read or not within 3 ms), so that no drive could have had a new sample
+in time. Any other
+failure, and one that fails four times, fails here with the suite's message and the evidence.
 """
 
 from __future__ import annotations
@@ -26,7 +27,9 @@ REPO = Path(__file__).resolve().parents[2]
 SUITE = "tests/unit/test_drive_conformance.py"
 FACTORY = "hil.canopen_factory:conformance_node"
 STALL_US = 5000.0  # servo_loop.loop.STALL_NS
-ATTEMPTS = 3
+PERIOD_US = 1000.0  # a wake-up this late is a missed deadline
+PREPARE_MARGIN_US = 300.0  # servo_loop.drive.PREPARE_MARGIN_NS: a wake-up this late may leave no time to prepare
+ATTEMPTS = 4  # the first run, then up to three repeats of the failed checks the VM spoiled (a few seconds each)
 
 pytestmark = pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None,
                                 reason="the CAN namespace needs root and iproute2")
@@ -56,16 +59,30 @@ def _run(tmp: Path, tag: str, select: list[str] | None = None) -> tuple[dict, di
 
 
 def _spoiled_by(evidence: list) -> str | None:
-    """Why this VM, not the drive, made the test fail (None: it did not)."""
+    """Why this VM, not the drive, made the test fail (None: it did not).
+
+    The harness missing a deadline (a wake-up a period late or more: its reads come late, so a
+    sample is older than two periods when read); a SYNC without an answer within 3 ms; TPDOs back
+    later than the time to the next read (0.7 ms), or stale reads, each either with its SYNC sent
+    and the answer not back, or after a wake-up late enough (0.3 ms, the loop's prepare margin)
+    for the SYNC to be skipped, as the contract lets it be. A stale read with no SYNC sent for it
+    and no such wake-up, or a failing check with none of these, is the drive's and fails.
+    """
     late = max((e["max_late_us"] for e in evidence), default=0.0)
-    if late > STALL_US:
-        return f"a stall of this machine (a wake-up {late / 1000:.1f} ms late)"
+    if late >= PERIOD_US:
+        return f"the harness woke {late / 1000:.1f} ms late (a missed deadline{', a stall' if late > STALL_US else ''})"
+    lost = sum(e.get("unanswered_syncs", 0) for e in evidence)
+    if lost:
+        return f"{lost} SYNCs without an answer within 3 ms (the node or the receive thread did not run)"
     slow = sum(e["tpdo_back_over_700us"] for e in evidence)
     stale = sum(e["stale_reads"] for e in evidence)
-    if stale and slow:
-        worst = max(e["tpdo_back_max_us"] or 0.0 for e in evidence)
-        return (f"{stale} stale reads, {slow} TPDO sets back more than 0.7 ms after their SYNC (the time to the "
-                f"read; worst {worst:.0f} us)")
+    awaiting = sum(e.get("stale_awaiting_answer", 0) for e in evidence)
+    worst = max((e["tpdo_back_max_us"] or 0.0 for e in evidence), default=0.0)
+    if stale > awaiting and late < PREPARE_MARGIN_US:
+        return None  # a stale read with no SYNC sent for it, the harness on time: the drive's doing
+    if slow or stale:
+        return (f"{stale} stale reads ({awaiting} with their SYNC sent, the answer not back; the harness up to "
+                f"{late:.0f} us late), {slow} TPDO sets back more than 0.7 ms after their SYNC (worst {worst:.0f} us)")
     return None
 
 

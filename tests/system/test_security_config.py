@@ -280,7 +280,13 @@ def test_no_hard_coded_non_loopback_address_in_the_sources():
     """Every address written into the project's code (tests aside) is loopback; the one exception is
     zenoh's multicast scouting group, used only when multicast scouting is switched on, which needs
     ``allow_remote=True``."""
+    from servo_loop.fieldbus.transport import DEFAULT_GROUP, MULTICAST_ROUTE
+
     allowed = {DEFAULT_MULTICAST_ADDRESS.rsplit(":", 1)[0]}
+    # the CAN-over-UDP group and its route, in the transport only: its sockets are only ever made inside the
+    # project's own network namespace, holding nothing but lo (transport.confinement_problem; checked by
+    # tests/unit/test_fieldbus_transport.py and tests/system/test_can_transport.py), so the frames cannot leave it
+    can_transport = (Path("servo_loop/fieldbus/transport.py"), {DEFAULT_GROUP, MULTICAST_ROUTE.split("/")[0]})
     bad, seen = [], 0
     for rel, p in _project_python_files():
         if rel.parts[0] == "tests":
@@ -288,7 +294,7 @@ def test_no_hard_coded_non_loopback_address_in_the_sources():
         for node in _string_constants(ast.parse(p.read_text(), str(rel))):
             for host in _addresses_in(node.value):
                 seen += 1
-                if host in allowed or host == "localhost":
+                if host in allowed or host == "localhost" or (rel == can_transport[0] and host in can_transport[1]):
                     continue
                 try:
                     ok = ipaddress.ip_address(host).is_loopback
