@@ -38,9 +38,11 @@ NS_PREFIX = "spmcan-"
 #: it and the master's receive thread run at SCHED_FIFO 20 (both block between frames, so they cannot
 #: starve the machine). At normal priority on this shared 2-core VM the node handled its SYNCs 17 ms
 #: late at p50 (2026-12-16) and the loop, fed that old, went unstable within 0.1 s. And the node gets a
-#: CPU apart from the servo loop's (node_cpu=auto: the last CPU, the loop on CPU 0): at SCHED_FIFO it
-#: woke on each of the master's frames and preempted the sending loop, whose prepare (two RPDOs and the
-#: SYNC) then took 555 us at p50 instead of 66, and 6.5% of the reads were stale instead of 1.8%.
+#: CPU of its own (node_cpu=auto: the last): at SCHED_FIFO anywhere it woke on each of the master's frames
+#: and preempted the sending loop, whose prepare (two RPDOs and the SYNC) then took 555 us at p50 instead
+#: of 66 (6.5% of the reads stale instead of 0.9%). The servo loop is left free (servo_cpu=none): pinned
+#: to CPU 0 it shared it with another user's process that kept CPU 0 busy, 29-34% of its reads were
+#: stale and the supervisor stopped both runs; free, 5-19% and both runs completed (2026-12-16).
 LAUNCH_DEFAULTS = {"node_rt_priority": "20", "rx_priority": "20", "node_cpu": "auto"}
 NODE_RECORD = "drive_node_truth.f64"
 NODE_RECORD_META = "drive_node_truth.json"
@@ -96,10 +98,10 @@ class FieldbusPlan:
 
 
     def servo_env(self) -> dict | None:
-        """The servo's environment: its loop kept off the node's CPU (``SPM_SERVO_MAIN_CPU``), or None (inherit)."""
-        if self.cfg.node_cpu is None:
+        """The servo's environment: its loop on ``servo_cpu`` (``SPM_SERVO_MAIN_CPU``), or None (inherit)."""
+        if self.cfg.servo_cpu is None:
             return None
-        return {**os.environ, "SPM_SERVO_MAIN_CPU": "1" if self.cfg.node_cpu == 0 else "0"}
+        return {**os.environ, "SPM_SERVO_MAIN_CPU": str(self.cfg.servo_cpu)}
 
 
 def remove_stale_namespaces() -> None:

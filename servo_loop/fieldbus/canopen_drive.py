@@ -145,7 +145,8 @@ OPTIONS = {
     "rx_priority": "SCHED_FIFO priority of canopen's receive thread (0: normal; default 0)",
     # read by spm launch for the drive node it starts (the master ignores them)
     "node_rt_priority": "spm launch: SCHED_FIFO priority of the drive node process (0: normal)",
-    "node_cpu": "spm launch: the drive node's CPU (auto: the last one, the servo loop on another; none)",
+    "node_cpu": "spm launch: the drive node's CPU (auto: the last one; none: any)",
+    "servo_cpu": "spm launch: the servo loop's CPU (auto: one other than the node's; none: any, the default)",
     "node_inject_at_s": "spm launch: the node raises node_inject_code this long after its first SYNC (a test)",
     "node_inject_code": "spm launch: the EMCY code to inject (default 0x8611, following error)",
 }
@@ -180,7 +181,8 @@ class CanopenDriveConfig:
     truth_ring: str | None = None
     rx_priority: int = 0  # SCHED_FIFO priority of canopen's receive thread (0: leave it as it is; opt-in)
     node_rt_priority: int = 0  # the drive node spm launch starts (the master does not use these three)
-    node_cpu: int | None = None  # the node's CPU (None: any); spm launch then keeps the servo loop off it
+    node_cpu: int | None = None  # the node's CPU (None: any)
+    servo_cpu: int | None = None  # the servo loop's CPU (None: any; spm launch passes it as SPM_SERVO_MAIN_CPU)
     node_inject_at_s: float | None = None
     node_inject_code: int = 0x8611
     run_dir: str | None = None  # where the master writes its own record (drive_canopen.json) at close
@@ -204,9 +206,9 @@ class CanopenDriveConfig:
             raise OptionError(f"{OPTION} quick_stop_decel_mps2", self.quick_stop_decel_mps2,
                               "must be a number in [0.1, 100] m/s^2")
         n_cpu = os.cpu_count() or 1
-        if self.node_cpu is not None and (isinstance(self.node_cpu, bool) or not (
-                isinstance(self.node_cpu, int) and 0 <= self.node_cpu < n_cpu)):
-            raise OptionError(f"{OPTION} node_cpu", self.node_cpu, f"must be auto, none or a CPU in [0, {n_cpu - 1}]")
+        for name, cpu in (("node_cpu", self.node_cpu), ("servo_cpu", self.servo_cpu)):
+            if cpu is not None and (isinstance(cpu, bool) or not (isinstance(cpu, int) and 0 <= cpu < n_cpu)):
+                raise OptionError(f"{OPTION} {name}", cpu, f"must be auto, none or a CPU in [0, {n_cpu - 1}]")
         if self.node_inject_at_s is not None and not (math.isfinite(self.node_inject_at_s)
                                                       and 0 <= self.node_inject_at_s <= 86400):
             raise OptionError(f"{OPTION} node_inject_at_s", self.node_inject_at_s, "must be a number in [0, 86400] s")
@@ -243,14 +245,21 @@ class CanopenDriveConfig:
 
             ring = str(Path(run_dir) / FILE_NAME)
         inject_at = options.get("node_inject_at_s")
-        raw_cpu = str(options.get("node_cpu", "none")).strip().lower()
         n_cpu = os.cpu_count() or 1
+        raw_cpu = str(options.get("node_cpu", "none")).strip().lower()
         if raw_cpu == "auto":
             node_cpu = n_cpu - 1 if n_cpu >= 2 else None
         elif raw_cpu == "none":
             node_cpu = None
         else:
             node_cpu = _int(options, "node_cpu", 0, 0, n_cpu - 1)
+        raw_servo = str(options.get("servo_cpu", "none")).strip().lower()
+        if raw_servo == "auto":
+            servo_cpu = None if n_cpu < 2 else (0 if node_cpu != 0 else 1)
+        elif raw_servo == "none":
+            servo_cpu = None
+        else:
+            servo_cpu = _int(options, "servo_cpu", 0, 0, n_cpu - 1)
         eds = options.get("eds")
         if eds is not None:
             existing_file(f"{OPTION} eds", eds, "an existing EDS file (CiA 306)")
@@ -263,7 +272,7 @@ class CanopenDriveConfig:
                    command_timeout_ms=_int(options, "command_timeout_ms", 50, 5, 1000, "ms"),
                    quick_stop_decel_mps2=_real(options, "quick_stop_decel_mps2", 8.0, 0.1, 100.0, "m/s^2"),
                    rx_priority=_int(options, "rx_priority", 0, 0, 99),
-                   node_rt_priority=_int(options, "node_rt_priority", 0, 0, 99), node_cpu=node_cpu,
+                   node_rt_priority=_int(options, "node_rt_priority", 0, 0, 99), node_cpu=node_cpu, servo_cpu=servo_cpu,
                    node_inject_at_s=None if inject_at is None else _real(options, "node_inject_at_s", 0, 0, 86400,
                                                                          "s"),
                    node_inject_code=_int(options, "node_inject_code", 0x8611, 0x1000, 0xFFFF),

@@ -26,8 +26,11 @@ def test_a_run_gets_a_namespace_and_port_of_its_own_and_the_bus_load_is_printed(
     assert lines == [f"spm launch: CAN bus ({a.spec.describe()}): 6 frames and 703 bits per 1000 us cycle at "
                      "1 Mbit/s: bus load 70.3% (worst cycle 105.0%)"]
     # spm launch's defaults for this machine, each overridable
-    assert (a.cfg.node_rt_priority, a.cfg.rx_priority) == (20, 20)
-    assert F.plan("canopen", {"node_rt_priority": "0", "node_cpu": "none"}, 1_000_000).servo_env() is None
+    assert (a.cfg.node_rt_priority, a.cfg.rx_priority) == (20, 20) and a.servo_env() is None
+    assert a.cfg.node_cpu == (os.cpu_count() - 1 if os.cpu_count() >= 2 else None)
+    pinned = F.plan("canopen", {"servo_cpu": "auto"}, 1_000_000)
+    if os.cpu_count() >= 2:
+        assert pinned.servo_env()["SPM_SERVO_MAIN_CPU"] != str(pinned.cfg.node_cpu)
 
 
 def test_not_root_is_one_line_before_anything_starts(monkeypatch):
