@@ -17,7 +17,7 @@ before it (every SYNC sends the torques written since the previous one first), s
 of sending leaves the tick's path for the loop's wait, as the simulated drive's integration
 does. A caller that never calls ``prepare`` gets its RPDOs sent by ``write`` and a SYNC from
 each read, for the next read; a loop that prepares but skipped it once (a tick that overran)
-gets one stale read (``FALLBACK_AFTER_READS``).
+gets one stale read, and that read sends the SYNC for the next (``FALLBACK_AFTER_READS``).
 
 Heartbeats: the node's are consumed here (``read`` checks their age, counting only the time
 the servo ran: a stall of this machine is not the node's silence); the master's own come from
@@ -67,11 +67,14 @@ DIAG_N = 1 << 16
 # previous one means the servo did not run (a stall of this machine), and the node's heartbeats could
 # not have been taken in meanwhile, so that time is not held against the node.
 WATCH_GAP_NS = 5_000_000
-# A read that finds no SYNC sent since the previous one sends one itself, for the next read, but only for a
-# caller that does not call prepare (none in the last this many reads): a loop that prepares and skipped
-# it once (a tick that overran) gets one stale read, and its next prepare sends the SYNC again. A SYNC
-# sent from every read as well would keep the prepare's from going out (two within a quarter period).
-FALLBACK_AFTER_READS = 8
+# A read that finds no SYNC sent since the previous one sends one itself, for the next read, once the caller
+# has not called prepare for more than this many reads: a loop whose tick overran (no time left to prepare)
+# gets one stale read, and that read's SYNC serves the next one. Not from every read with no SYNC since the
+# previous: sent ~0.2 ms before the next prepare, it kept the prepare's SYNC from going out (two within a
+# quarter period) and the loop stayed on read-time SYNCs. Under load (load average 6, 2026-12-16) a loop
+# woke 1-6 ms late at every tick of its first 10 and never prepared; waiting for 8 such reads left the
+# node without a SYNC for 20 ms.
+FALLBACK_AFTER_READS = 1
 # A write with its tick's next deadline less than this away sends the SYNC itself: the loop prepares only a
 # deadline PREPARE_MARGIN_NS or more away, and the rest of its tick (the publish, the record) follows the
 # write. Under load (a wake-up 0.3 ms late and more in 17% of the ticks, 2026-12-16) those ticks had no

@@ -175,11 +175,12 @@ def test_a_killed_node_is_a_lost_heartbeat_within_three_periods(node_killed):
     run = node_killed["run"]
     rep = json.loads((run / "drive_canopen.json").read_text())
     assert rep["heartbeat_lost"] and rep["heartbeat_consumer_ms"] == 30
-    # detected at the first read after 3 x 10 ms of silence: one tick (1 ms) of granularity, and the
-    # kill came at most one heartbeat period after the node's last heartbeat
+    # detected at the first read after 3 x 10 ms of silence (one tick, 1 ms, of granularity), so at most
+    # 32 ms after the kill; how much less depends on when the node's last heartbeat went out before it
+    # (they jitter under load: one came 15 ms before the kill at load average 8, 2026-12-16)
     assert 30.0 <= rep["heartbeat_silent_ms"] <= 32.0, rep["heartbeat_silent_ms"]
     after_kill_ms = (rep["heartbeat_lost_at_ns"] - node_killed["killed_ns"]) * 1e-6
-    assert 20.0 <= after_kill_ms <= 32.0, after_kill_ms
+    assert 0.0 < after_kill_ms <= 32.0, after_kill_ms
 
 
 def test_the_supervisor_stops_naming_the_lost_heartbeat(node_killed):
