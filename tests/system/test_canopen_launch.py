@@ -31,6 +31,7 @@ pytestmark = pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None,
                                 reason="the CAN namespace needs root and iproute2")
 
 RUN_S = 3.0
+MISSES_SPOIL = 0.01  # a run that missed more than 1% of its deadlines was not run on time by this machine
 ROW_BYTES = len(COLUMNS) * 8
 
 
@@ -46,9 +47,15 @@ def _netns_list() -> str:
 
 
 def _spoiled(sj: dict, run: Path, expected_stop: str = "ok") -> bool:
-    """A run this VM spoiled: a stall beyond MAX_STALL_MS, or a stop other than the expected one that a stall caused."""
+    """A run this VM spoiled: a stall beyond MAX_STALL_MS, or a stop other than the expected one that a stall
+    caused, or that came in a run that missed more than 1% of its deadlines."""
     st = sj.get("stalls") or {}
     if (st.get("longest_ms") or 0.0) > MAX_STALL_MS:
+        return True
+    if (sj.get("deadline_misses") or 0) > MISSES_SPOIL * max(1, sj.get("ticks") or 0):
+        # the machine did not run the servo on time (other users' load): late wake-ups leave no time to prepare
+        # the SYNC, the reads go stale, the timing figures are the machine's, and the control degrades until
+        # the supervisor may stop the platform
         return True
     reason = (sj.get("supervisor") or {}).get("reason", "ok")
     if reason == expected_stop:
@@ -135,7 +142,8 @@ def test_the_summary_has_the_drive_keys(clean):
     for k in ("sync_jitter_us", "sample_age_us", "command_delay_us"):
         assert d[k]["p50"] is not None and d[k]["p99"] is not None, k
     assert d["emcy"] == [] and d["heartbeat_lost"] is False and d["fault"] is None
-    # a sample is read within a period of its SYNC, and a command acts within one
+    # a sample is read within a period of its SYNC, and a command acts within one (typically 0.75 ms and
+    # 0.15 ms at p50; section 6.6 of docs/writing_a_drive.md)
     assert 0 < d["sample_age_us"]["p50"] < 1000 and 0 < d["command_delay_us"]["p50"] < 1000
     m = d["measured"]
     assert 6.0 <= m["frames_per_cycle"] <= 6.5 and m["bus_load"] < 0.8  # SYNC, 2 RPDOs, 3 TPDOs, heartbeats

@@ -65,7 +65,9 @@ def _cycle(d, n, force=None):
 def test_an_injected_following_error_reaches_the_master_as_fault_with_its_code(rig):
     from spm_model import PlatformModel
 
-    d = _drive(rig, heartbeat_misses=50, sync_loss_cycles=1000)
+    # lenient watchdogs on both sides (this VM starves a test process's threads for 100s of ms under load):
+    # the test is about the EMCY, not about a lost master or node
+    d = _drive(rig, heartbeat_misses=100, master_timeout_ms=2000, sync_loss_cycles=2000)
     try:
         d.open(time.monotonic_ns())
         assert d.state == DriveState.SWITCH_ON_DISABLED
