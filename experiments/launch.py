@@ -40,7 +40,7 @@ from servo_loop.run_setup import RunConfig, RunSetup
 from servo_loop import options as run_limits
 from spm_model import OptionError
 
-from . import metrics
+from . import fieldbus_launch, metrics
 from .run_dirs import CREDENTIALS_DIR, default_run_dir
 
 #: ``spm launch`` / ``spm demo`` exit codes (documented in docs/experiments.md)
@@ -191,6 +191,9 @@ def launch(opts: LaunchOptions, log=lambda s: print(s, file=sys.stderr), watch=N
     last tick to the summary written) and, once drawn, ``figures``.
     """
     setup = RunSetup(opts)  # validates the trajectory (stroke), controller and drive options up front
+    fieldbus = fieldbus_launch.plan(opts.drive, opts.drive_options, int(round(setup.period_s * 1e9)), log)
+    if fieldbus is not None:  # --drive canopen: the run's own CAN bus, and the drive node as a third process
+        opts = fieldbus_launch.with_fieldbus_options(opts, fieldbus)
     run_dir = _run_dir(opts)
     run_dir.mkdir(parents=True, exist_ok=True)
     from protocol.credentials import create_credentials
@@ -222,6 +225,7 @@ def launch(opts: LaunchOptions, log=lambda s: print(s, file=sys.stderr), watch=N
     with contextlib.ExitStack() as stack:
         _catch_signals(stack, interrupted)
         t_start = time.monotonic()
+        node = _start_drive_node(stack, fieldbus, run_dir, opts) if fieldbus is not None else None
         server = stack.enter_context(Child("dynamics_server", server_argv, run_dir))
         ready_s = server.wait_event("ready", opts.ready_timeout_s)
         if ready_s is None:
@@ -229,12 +233,15 @@ def launch(opts: LaunchOptions, log=lambda s: print(s, file=sys.stderr), watch=N
         servo_argv = [py, "-m", "servo_loop", "--run-dir", str(run_dir)]
         for ep in ready_s["endpoints"]:
             servo_argv += ["--connect", ep]
-        servo = stack.enter_context(Child("servo", servo_argv, run_dir))
+        servo = stack.enter_context(Child("servo", servo_argv, run_dir,
+                                          env=fieldbus.servo_env() if fieldbus is not None else None))
         ready_v = servo.wait_event("ready", opts.ready_timeout_s)
         if ready_v is None:
             raise RuntimeError(f"the servo did not become ready (see {run_dir}/servo.stderr)")
         launch_info["endpoints"] = {"dynamics_server": ready_s["endpoints"], "servo": ready_v["endpoints"]}
         launch_info["pids"] = {"dynamics_server": server.p.pid, "servo": servo.p.pid}
+        if node is not None:
+            launch_info["pids"]["drive_node"] = node.p.pid
         (run_dir / "launch.json").write_text(json.dumps(launch_info, indent=1) + "\n")
         session, control = _control_session(stack, ns, ready_s["endpoints"] + ready_v["endpoints"], auth_file)
         if not _wait_liveliness(session, ns, timeout_s=10.0):
@@ -266,11 +273,16 @@ def launch(opts: LaunchOptions, log=lambda s: print(s, file=sys.stderr), watch=N
         t_servo_done = time.monotonic()
         rc_servo = servo.finish(15.0)
         server_left_first = server.p.poll() is not None  # it ended before the launcher asked it to
+        node_left_first = node is not None and node.p.poll() is not None
         _send(control, run_id, "shutdown", "run over")
         rc_server = server.finish(10.0)
+        rc_node = _stop_drive_node(node, fieldbus.reaction_s if rc_servo != 0 else 0.0) if node is not None else None
         summary = summarize_run(run_dir, setup, opts, rc_servo, rc_server, interrupted["sig"])
-        summary["left_running"] = [c.name for c in (server, servo) if c.group_alive()]
-        summary["ended_early"] = ended_early(summary, interrupted["sig"] is not None, server_left_first)
+        summary["left_running"] = [c.name for c in (server, servo, node) if c is not None and c.group_alive()]
+        if node is not None:
+            _fieldbus_summary(summary, run_dir, rc_node)
+        summary["ended_early"] = ended_early(summary, interrupted["sig"] is not None, server_left_first,
+                                             node_left_first)
         summary["exit_code"] = exit_code(summary)
         t_last_tick = _last_tick_monotonic(run_dir, summary, t_servo_done)
         summary["phases_s"] = {"startup": t_ready - t_start, "run": t_last_tick - t_go,
@@ -317,7 +329,8 @@ def _newest_telemetry(sub):
         return None
 
 
-def ended_early(summary: dict, interrupted: bool, server_left_first: bool) -> dict | None:
+def ended_early(summary: dict, interrupted: bool, server_left_first: bool,
+                node_left_first: bool = False) -> dict | None:
     """``{"process", "why", "processes"}`` when a process ended the run early, for a reason other than the run's
     end or the user's stop; ``processes`` maps every such process to its reason, ``process`` is the first.
 
@@ -325,6 +338,7 @@ def ended_early(summary: dict, interrupted: bool, server_left_first: bool) -> di
     user interrupted the launcher, the launcher's own stop; so a SIGTERM sent to the servo alone,
     or a run-control stop the launcher never sent, is named. The server: leaving before the
     launcher's ``shutdown`` (its own summary says why, e.g. a run-control message or a signal).
+    The drive node (``--drive canopen``): leaving before the servo ended and the launcher stopped it.
     """
     codes = summary.get("exit_codes") or {}
     found = {}
@@ -338,6 +352,8 @@ def ended_early(summary: dict, interrupted: bool, server_left_first: bool) -> di
     if server_left_first:
         found["dynamics_server"] = (summary.get("dynamics_server_exit_reason")
                                     or f"exit code {codes.get('dynamics_server')}")
+    if node_left_first:
+        found["drive_node"] = f"exit code {codes.get('drive_node')} before the servo ended"
     if not found:
         return None
     first = next(iter(found))
@@ -347,7 +363,8 @@ def ended_early(summary: dict, interrupted: bool, server_left_first: bool) -> di
 def exit_code(summary: dict) -> int:
     """The launch's exit code (the ``EXIT_*`` table at the top of this module)."""
     codes = summary.get("exit_codes") or {}
-    clean = codes.get("servo") == 0 and codes.get("dynamics_server") == 0 and not summary.get("left_running")
+    clean = (codes.get("servo") == 0 and codes.get("dynamics_server") == 0 and codes.get("drive_node", 0) == 0
+             and not summary.get("left_running"))
     if summary.get("interrupted_by"):
         return EXIT_INTERRUPTED if clean else EXIT_FAILED
     if summary.get("ended_early"):
@@ -357,6 +374,38 @@ def exit_code(summary: dict) -> int:
     if summary.get("supervisor_stop_s") is not None:
         return EXIT_SUPERVISOR_STOP
     return EXIT_OK
+
+
+def _start_drive_node(stack: contextlib.ExitStack, fieldbus, run_dir: Path, opts: LaunchOptions) -> Child:
+    """The run's CAN bus (its namespace, removed last) and the drive node on it, ready (``--drive canopen``)."""
+    stack.enter_context(fieldbus.bus())
+    node = stack.enter_context(Child("drive_node", fieldbus.node_argv(run_dir, opts.disturbance, opts.payload_error),
+                                     run_dir))
+    if node.wait_event("ready", opts.ready_timeout_s) is None:
+        raise RuntimeError(f"the drive node did not become ready (see {run_dir}/drive_node.stderr)")
+    return node
+
+
+def _stop_drive_node(node: Child, reaction_s: float) -> int:
+    """After the servo (which disabled the drive and set the node pre-operational): SIGTERM, it records and exits.
+
+    ``reaction_s``: a servo that did not end cleanly left the node to its own reaction to a lost
+    master; it is given that long to take it (and record it) first.
+    """
+    if reaction_s > 0:
+        try:
+            node.p.wait(reaction_s)
+        except subprocess.TimeoutExpired:
+            pass
+    node.signal(signal.SIGTERM)
+    return node.finish(10.0)
+
+
+def _fieldbus_summary(summary: dict, run_dir: Path, rc_node) -> None:
+    """The summary's ``drive`` keys and the node's exit code (``experiments.fieldbus_launch``)."""
+    servo = json.loads((run_dir / "servo.json").read_text()) if (run_dir / "servo.json").exists() else {}
+    summary["exit_codes"]["drive_node"] = rc_node
+    summary["drive"] = fieldbus_launch.drive_summary(run_dir, servo.get("t0_ns"), summary.get("supervisor"))
 
 
 def _catch_signals(stack: contextlib.ExitStack, interrupted: dict) -> None:

@@ -183,6 +183,93 @@ class _CallableClock:
                 time.sleep((deadline_ns - now - 200_000) * 1e-9)
 
 
+class PreparingClock:
+    """The real clock (``servo_loop.clock.RealClock``) naming each deadline to the drive while it waits for it.
+
+    ``ServoLoop`` calls ``Drive.prepare(deadline)`` before it waits for a deadline more than
+    ``PREPARE_MARGIN_NS`` away; a drive that does its sample's work there (a fieldbus drive
+    sending its SYNC) is checked on this clock as the servo runs it.
+    """
+
+    def __init__(self, drive: Drive, spin_us: float | None = None):
+        from servo_loop.clock import DEFAULT_SPIN_US, RealClock
+
+        self._clock = RealClock(spin_us=DEFAULT_SPIN_US if spin_us is None else spin_us)
+        self.drive = drive
+        self.realtime = True
+        self.max_late_ns = 0  # the latest wake-up past a deadline still ahead when asked for (a stall shows here)
+
+    def now_ns(self) -> int:
+        return self._clock.now_ns()
+
+    def write_time_ns(self, k: int, wake_ns: int) -> int:
+        return self._clock.write_time_ns(k, wake_ns)
+
+    def sleep_until(self, deadline_ns: int) -> int:
+        from servo_loop.drive import PREPARE_MARGIN_NS
+
+        now = self._clock.now_ns()
+        if deadline_ns - now > PREPARE_MARGIN_NS:
+            self.drive.prepare(deadline_ns)
+        wake = self._clock.sleep_until(deadline_ns)
+        if deadline_ns > now:  # a deadline already past when asked for (after a long command) is no stall
+            self.max_late_ns = max(self.max_late_ns, wake - deadline_ns)
+        return wake
+
+
+def request_factory(make: Callable[..., Any], options: Mapping[str, str] | None = None,
+                    max_sample_age_ns: int = 0, run_dir: str | None = None) -> Callable[[], DriveUnderTest]:
+    """A conformance factory from a servo drive factory ``make(request: DriveRequest) -> Drive``.
+
+    Each drive is made for the default platform on the real clock (``PreparingClock``), with
+    ``options`` as its ``--drive-option`` settings; ``max_sample_age_ns`` is how old its
+    sample may be when read (0: latched at the read).
+    """
+    from servo_loop.drive import DriveRequest
+
+    def factory() -> DriveUnderTest:
+        drive = make(DriveRequest(params=default_params(), disturbance="none", realtime=True, run_dir=run_dir,
+                                  options=dict(options or {})))
+        if not isinstance(drive, Drive):
+            raise ConformanceConfigError(f"{make!r} returned {type(drive).__name__}, not a servo_loop.drive.Drive")
+        return DriveUnderTest(drive=drive, clock=PreparingClock(drive), max_sample_age_ns=max_sample_age_ns)
+
+    factory.conformance_name = getattr(make, "__name__", "drive")
+    return factory
+
+
+def conformance_fixtures(specs: list[FactorySpec]):
+    """The ``dut_spec``, ``make_dut`` and ``dut`` fixtures of the suite over ``specs`` (``spm drive-check``).
+
+    The same fixtures as ``tests/unit/test_drive_conformance.py``'s; a module that assigns them
+    and subclasses :class:`DriveConformance` is a conformance test module.
+    """
+
+    @pytest.fixture(params=specs, ids=[s.name for s in specs])
+    def dut_spec(request):
+        return request.param
+
+    @pytest.fixture
+    def make_dut(dut_spec, request):
+        apply_known_deviations(request, dut_spec)
+        made: list[Harness] = []
+
+        def make() -> Harness:
+            h = Harness(as_drive_under_test(call_factory(dut_spec.make)))
+            made.append(h)
+            return h
+
+        yield make
+        for h in made:
+            h.close()
+
+    @pytest.fixture
+    def dut(make_dut) -> "Harness":
+        return make_dut()
+
+    return dut_spec, make_dut, dut
+
+
 # ====================================================================== the registry
 def simulated_drive() -> DriveUnderTest:
     """The built-in factory: :class:`hil.sim_drive.SimulatedDrive` over a default plant, virtual time."""
@@ -198,9 +285,29 @@ def simulated_drive() -> DriveUnderTest:
 # Known, reported deviations of the simulated drive (see the final report / test docstrings).
 SIMULATED_KNOWN_DEVIATIONS: dict[str, str] = {}  # none left: the three reported were fixed in hil/
 
+def canopen_twin() -> DriveUnderTest:
+    """The built-in ``canopen-sim`` drive: the simulated drive behind the CANopen timing, virtual time, deterministic.
+
+    Its clock names each deadline to the drive while it "waits" (``PreparingVirtualClock``, as
+    ``ServoLoop`` does): the twin's SYNC goes out there. A sample is about a period old when read.
+    """
+    from servo_loop.drive import DriveRequest
+
+    from .canopen_sim import PreparingVirtualClock, make_drive
+
+    drive = make_drive(DriveRequest(params=default_params(), disturbance="none", realtime=False))
+    return DriveUnderTest(drive=drive, clock=PreparingVirtualClock(drive, start_ns=5_000_000_000),
+                          inject_fault=drive.inject_fault, still_tolerance_counts=0,
+                          max_sample_age_ns=2 * drive.period_ns)
+
+
 BUILTIN_FACTORIES: dict[str, FactorySpec] = {
     "simulated": FactorySpec("simulated", simulated_drive, SIMULATED_KNOWN_DEVIATIONS),
+    "canopen-sim": FactorySpec("canopen-sim", canopen_twin),
 }
+
+#: The factories ``spm drive-check`` runs the suite over (its generated test module reads them).
+DRIVE_CHECK_SPECS: list[FactorySpec] = []
 
 
 def register_factory(name: str, make: Callable[[], Any], known_deviations: Mapping[str, str] | None = None) -> None:
@@ -295,6 +402,8 @@ class Harness:
         self.now = int(self.clock.now_ns())
         self.read_status = 0
         self.closed = False
+        self.trace: list[tuple[np.ndarray, int]] | None = None  # (counts, sample time) of each read, when tracing
+        self.first_write_ns: int | None = None  # the first write since start_trace
 
     # ------------------------------------------------------------ derived quantities
     @property
@@ -316,9 +425,13 @@ class Harness:
 
     def read(self) -> int:
         self.read_status = self.drive.read(self.now, self.sample)
+        if self.trace is not None:
+            self.trace.append((self.sample.counts.copy(), int(self.sample.sample_time_ns)))
         return self.read_status
 
     def write(self, force) -> int:
+        if self.trace is not None and self.first_write_ns is None:
+            self.first_write_ns = self.now
         return self.drive.write(np.asarray(force, dtype=float), self.now)
 
     def tick(self, force=None) -> tuple[int, int | None]:
@@ -420,11 +533,55 @@ class Harness:
         return False
 
     # ------------------------------------------------------------ motion measurement
-    def leg_speeds(self, counts_history: list[np.ndarray], window: int) -> np.ndarray:
-        """Max leg speed (m/s) over each ``window`` ticks of a counts history."""
+    def leg_speeds(self, counts_history: list[np.ndarray], window: int, times_ns: list[int] | None = None) -> np.ndarray:
+        """Max leg speed (m/s) over each ``window`` reads of a counts history.
+
+        ``times_ns``: the samples' times; the speed is then the count change over the time between
+        the samples, as a drive on a real clock needs (a tick lasts a period only on a virtual one,
+        and a stale read repeats the previous sample). Without them, or where two samples have
+        the same time, each read counts one period.
+        """
         c = np.asarray(counts_history, dtype=np.int64)
         d = np.abs(c[window::window] - c[:-window:window]) if len(c) > window else np.zeros((0, N_AXES))
-        return d.max(axis=1) * self.mpc / (window * self.period * 1e-9) if len(d) else np.zeros(0)
+        if not len(d):
+            return np.zeros(0)
+        nominal = window * self.period * 1e-9
+        if times_ns is None:
+            return d.max(axis=1) * self.mpc / nominal
+        t = np.asarray(times_ns, dtype=np.int64)
+        dt = (t[window::window] - t[:-window:window])[:len(d)] * 1e-9
+        return d.max(axis=1) * self.mpc / np.where(dt > 0, dt, nominal)
+
+    def start_trace(self) -> None:
+        """Keep (counts, sample time) of every read, and the first write's time, from now on (see :meth:`acceleration`)."""
+        self.trace = [(self.counts(), int(self.sample.sample_time_ns))]
+        self.first_write_ns = None
+
+    def acceleration(self) -> tuple[np.ndarray, float]:
+        """Each leg's acceleration (m/s^2) under the force written since :meth:`start_trace`; and the samples' span (s).
+
+        A least-squares fit of ``x = c0 + c1 t + a t^2 / 2`` to the samples taken at or after the
+        first write (each sample time once: a stale read repeats one), on their own times: what a
+        constant force does, however long the ticks took and wherever between the write and the
+        next sample the drive applied it (the fit's free linear term takes that up).
+        """
+        assert self.trace and self.first_write_ns is not None, "start_trace() and a write first"
+        from_ns = self.first_write_ns
+        seen: dict[int, np.ndarray] = {}
+        for c, t in self.trace:
+            if t >= from_ns:
+                seen.setdefault(t, c)
+        ts = np.array(sorted(seen), dtype=np.int64)
+        assert len(ts) >= 4, f"only {len(ts)} distinct samples after the force was written"
+        x = np.array([seen[t] for t in ts], dtype=float) * self.mpc
+        tt = (ts - ts[0]) * 1e-9
+        basis = np.column_stack([np.ones_like(tt), tt, 0.5 * tt * tt])
+        coef, *_ = np.linalg.lstsq(basis, x - x[0], rcond=None)
+        return coef[2], float(tt[-1])
+
+    def count_tolerance_mps2(self, span_s: float, counts: float = 2.0) -> float:
+        """The acceleration that moves ``counts`` counts in ``span_s`` from rest: the fit's quantisation slack."""
+        return 2.0 * counts * self.mpc / (span_s * span_s)
 
 
 def _name(v) -> str:
@@ -558,13 +715,18 @@ class DriveConformance:
     # ------------------------------------------------------------------ force limits
     @pytest.mark.parametrize("direction", ["extend", "retract"])
     def test_force_above_peak_is_limited_and_accelerates_no_faster(self, make_dut, direction):
+        """Above the peak force the command is clipped to it: the legs accelerate as at the peak, not faster, not less.
+
+        Compared by each run's fitted acceleration on its samples' own times (``Harness.acceleration``):
+        on a real clock the ten ticks of two runs do not last equally long.
+        """
         sign = 1.0 if direction == "extend" else -1.0
-        moves = {}
+        accel, spans = {}, {}
         for label, scale in (("peak", 1.0), ("above", 1.5), ("huge", 1e6)):
             h = make_dut()
             h.open()
             h.enable()
-            c0 = h.counts()
+            h.start_trace()
             statuses = h.run(np.full(N_AXES, sign * scale * h.peak), 10)
             for k, (_, ws) in enumerate(statuses):
                 assert not ws & (Status.NOT_ENABLED | Status.NON_FINITE | Status.FAULT), f"{label} tick {k}: {_bits(ws)}"
@@ -572,14 +734,18 @@ class DriveConformance:
                     assert ws & Status.LIMITED, f"{label} tick {k}: {sign * scale * h.peak:.0f} N: {_bits(ws)}"
                 else:
                     assert not ws & Status.LIMITED, f"exactly the peak force is not limited: {_bits(ws)}"
-            moves[label] = (h.counts() - c0) * sign
+            a, spans[label] = h.acceleration()
+            accel[label] = a * sign
             h.settle()
             h.close()
-        tol = max(2, 0.02 * np.abs(moves["peak"]).max())
-        assert np.all(moves["peak"] > 0)
+        # 2% of the peak's acceleration, or what 2 counts of quantisation make of it over the run
+        tol = max(h.count_tolerance_mps2(spans["peak"]), 0.02 * np.abs(accel["peak"]).max())
+        assert np.all(accel["peak"] > 0), f"no acceleration at the peak force: {accel['peak']} m/s^2"
         for label in ("above", "huge"):
-            assert np.all(moves[label] <= moves["peak"] + tol), f"{label}: {moves[label]} vs peak {moves['peak']}"
-            assert np.all(moves[label] >= moves["peak"] - tol), f"{label}: clipped, not dropped: {moves[label]}"
+            assert np.all(accel[label] <= accel["peak"] + tol), \
+                f"{label}: {np.round(accel[label], 2)} vs peak {np.round(accel['peak'], 2)} m/s^2"
+            assert np.all(accel[label] >= accel["peak"] - tol), \
+                f"{label}: clipped, not dropped: {np.round(accel[label], 2)} vs peak {np.round(accel['peak'], 2)} m/s^2"
 
     def test_limited_is_per_axis(self, dut):
         dut.open()
@@ -599,12 +765,13 @@ class DriveConformance:
     def test_non_finite_command_is_refused_and_previous_kept(self, make_dut, bad):
         bad_cmd = {"nan": lambda f: _put(f, 0, np.nan), "inf": lambda f: _put(f, 3, np.inf),
                    "-inf": lambda f: _put(f, 5, -np.inf), "all_nan": lambda f: np.full(N_AXES, np.nan)}[bad]
-        runs = []
+        runs, accel, spans = [], [], []
         for with_bad in (False, True):
             h = make_dut()
             h.open()
             h.enable()
             c0 = h.counts()
+            h.start_trace()
             good = h.hold + 60.0
             h.run(good, 10)
             for k in range(20):
@@ -614,12 +781,17 @@ class DriveConformance:
                     assert not ws & Status.NOT_ENABLED, _bits(ws)
             assert h.drive.state == S.OPERATION_ENABLED
             runs.append(h.counts() - c0)
+            a, span = h.acceleration()  # the held good command's, on the samples' own times
+            accel.append(a)
+            spans.append(span)
             h.settle()
             h.close()
         clean, dirty = runs
         assert np.all(clean > 0.1e-3 / h.mpc), f"the valid command did not move the legs: {clean} counts"
-        tol = max(2, 0.02 * np.abs(clean).max())
-        assert np.all(np.abs(dirty - clean) <= tol), f"with {bad}: {dirty} vs clean {clean} counts"
+        # 2% of the clean run's acceleration, or what 2 counts of quantisation make of it over the run
+        tol = max(h.count_tolerance_mps2(spans[0]), 0.02 * np.abs(accel[0]).max())
+        assert np.all(np.abs(accel[1] - accel[0]) <= tol), \
+            f"with {bad}: {np.round(accel[1], 3)} vs clean {np.round(accel[0], 3)} m/s^2 ({dirty} vs {clean} counts)"
 
     # ------------------------------------------------------------------ faults
     @pytest.mark.parametrize("from_state", [S.OPERATION_ENABLED, S.SWITCH_ON_DISABLED, S.SWITCHED_ON], ids=_name)
@@ -693,8 +865,10 @@ class DriveConformance:
         last = {"coasting": dut.hold, "at_rest": dut.hold, "accelerating": dut.hold + 60.0,
                 "before_first_write": None}[lead_in]
         hist = [dut.counts()]
+        times = [dut.sample.sample_time_ns]
         dut.tick(last)
         hist.append(dut.counts())
+        times.append(dut.sample.sample_time_ns)
         st = dut.drive.quick_stop(dut.now)
         assert not st & Status.REFUSED, _bits(st)
         assert dut.drive.state == S.QUICK_STOP_ACTIVE or dut.drive.state == S.SWITCH_ON_DISABLED
@@ -703,6 +877,7 @@ class DriveConformance:
         for k in range(n_max):
             rs, ws = dut.tick(dut.hold)
             hist.append(dut.counts())
+            times.append(dut.sample.sample_time_ns)
             st = dut.drive.state
             if st == S.QUICK_STOP_ACTIVE:
                 assert rs & Status.QUICK_STOP, f"tick {k}: read in QUICK_STOP_ACTIVE: {_bits(rs)}"
@@ -712,8 +887,8 @@ class DriveConformance:
                 done_at = k
                 break
         window = max(1, min(10_000_000 // dut.period, len(hist) - 1))  # 10 ms (or the whole stop)
-        speeds = dut.leg_speeds(hist, window)
-        v0 = dut.leg_speeds(hist[:2], 1)[0] if len(hist) >= 2 else 0.0
+        speeds = dut.leg_speeds(hist, window, times)  # on the samples' own times: ticks are a period only virtually
+        v0 = dut.leg_speeds(hist[:2], 1, times[:2])[0] if len(hist) >= 2 else 0.0
         assert done_at is not None, (f"still in QUICK_STOP_ACTIVE after 2 s; leg speeds (mm/s, 10 ms windows) "
                                      f"at the end {np.round(speeds[-5:] * 1e3, 1)}")
         # decelerates: never faster than at the start (plus one count per window of quantisation)
@@ -872,6 +1047,6 @@ def _put(f: np.ndarray, j: int, v: float) -> np.ndarray:
 __all__ = [
     "BUILTIN_FACTORIES", "COMMAND_REACHABLE_STATES", "ConformanceConfigError", "DriveConformance", "DriveUnderTest",
     "ENV_VAR", "EXPECTED_TRANSITIONS", "FactorySpec", "Harness", "SIMULATED_KNOWN_DEVIATIONS", "all_factories",
-    "apply_known_deviations", "as_drive_under_test", "call_factory", "case_key", "factories_from_env", "register_factory",
-    "simulated_drive",
+    "apply_known_deviations", "as_drive_under_test", "call_factory", "case_key", "conformance_fixtures",
+    "factories_from_env", "PreparingClock", "register_factory", "request_factory", "simulated_drive",
 ]

@@ -116,6 +116,7 @@ BASE = {
     "servo": ["--run-dir", "run"],
     "monitor": ["--duration", "1"],  # the newest run directory under runs/: none in a case's directory
     "dynamics-server": ["--run-dir", "dyn", "--no-auth"],
+    "drive-check": ["--drive", "simulated"],
 }
 POSITIONALS = {"report": ["rep"], "credentials": ["cr"]}  # valid positional arguments, replaced by a positional's bad value
 
@@ -182,10 +183,17 @@ BAD_VALUES: dict[tuple[str, str], list] = {
     ("simulate", "--plot"): OUT_DIR + UNWRITABLE,
     ("simulate", "--out"): OUT_DIR + UNWRITABLE,
     ("simulate", "--staleness"): STALENESS,
-    ("simulate", "--drive"): DRIVE,
-    ("simulate", "--drive-option"): DRIVE_OPTION,
+    ("simulate", "--drive"): DRIVE + ["canopen"],  # the real CANopen master: refused in virtual time
+    ("simulate", "--drive-option"): DRIVE_OPTION + [V("bitrate=500000", extra=("--drive", "canopen-sim")),
+                                                    V("tpdo_back_us=2000", expect="2000", extra=("--drive", "canopen-sim")),
+                                                    V("bogus=1", expect="bogus", extra=("--drive", "canopen-sim"))],
     ("launch", "--drive"): DRIVE_SHORT,
-    ("launch", "--drive-option"): DRIVE_OPTION[:1],
+    ("launch", "--drive-option"): DRIVE_OPTION[:1] + [V("bitrate=500000", extra=("--drive", "canopen")),
+                                                      V("node_id=0", expect="0", extra=("--drive", "canopen")),
+                                                      V("interface=vcan", expect="vcan", extra=("--drive", "canopen")),
+                                                      V("heartbeat_ms=x", expect="x", extra=("--drive", "canopen")),
+                                                      V("node_cpu=4096", expect="4096", extra=("--drive", "canopen")),
+                                                      V("servo_cpu=x", expect="x", extra=("--drive", "canopen"))],
     ("demo", "--drive"): DRIVE_SHORT,
     ("demo", "--drive-option"): DRIVE_OPTION[1:],
     ("servo", "--drive"): DRIVE_SHORT,
@@ -265,6 +273,24 @@ BAD_VALUES: dict[tuple[str, str], list] = {
     ("study", "--tolerance-ages"): ["5,10", V("0,-1", expect="-1"), "abc"],
     ("study", "--scheduler"): SCHEDULER[:3] + SCHEDULER[5:7],
     ("report", "DIR"): ["{FIX}/missing_dir", "{FIX}/empty_dir", "{FIX}/a_file.txt"],
+    ("drive-check", "--drive"): ["nonsense", "no_such_module_xyz:make", "hil.conformance:no_such_factory",
+                                 "servo_loop.drive:N_AXES"],
+    ("drive-check", "--drive-option"): ["novalue", V("bitrate=500000", extra=("--drive", "canopen")),
+                                        V("node_id=0", expect="0", extra=("--drive", "canopen")),
+                                        V("x=1", expect="x", extra=("--drive", "simulated"))],
+    ("drive-node", "--channel"): ["10.0.0.1", "ff15::1", V("ws://10.1.2.3:5000/", extra=("--interface", "remote"))],
+    ("drive-node", "--bitrate"): ["999", "fast"],
+    ("drive-node", "--netns"): ["a/b", "none"],
+    ("drive-node", "--port"): ["80", "x"],
+    ("drive-node", "--node-id"): ["0", "128", "x"],
+    ("drive-node", "--run-dir"): OUT_DIR,
+    ("drive-node", "--disturbance"): DIST_SHORT,
+    ("drive-node", "--payload-error"): ["abc", "5"],
+    ("drive-node", "--inject-at"): ["-1", "x"],
+    ("drive-node", "--inject-code"): ["0x10", "x"],
+    ("drive-node", "--duration"): ["0", "x"],
+    ("drive-node", "--rt-priority"): ["100", "x"],
+    ("drive-node", "--cpu"): ["x", "4096"],
     ("report", "--out"): ["x.txt", "{FIX}/dir.html", "{FIX}/a_file.txt/r.html"],
 }
 

@@ -22,8 +22,8 @@ def _summary(why="end of run", codes=CLEAN, stop_s=None, server_why="run control
             "supervisor_stop_s": stop_s, "left_running": [], **kw}
 
 
-def _verdict(s, interrupted=False, server_left_first=False):
-    s["ended_early"] = ended_early(s, interrupted, server_left_first)
+def _verdict(s, interrupted=False, server_left_first=False, node_left_first=False):
+    s["ended_early"] = ended_early(s, interrupted, server_left_first, node_left_first)
     return s["ended_early"], exit_code(s)
 
 
@@ -51,6 +51,21 @@ def test_a_server_that_left_before_the_launchers_shutdown_exits_4_naming_both():
     early, rc = _verdict(_summary(server_why="SIGTERM"), server_left_first=True)
     assert rc == EXIT_ENDED_EARLY and early == {"process": "dynamics_server", "why": "SIGTERM",
                                                 "processes": {"dynamics_server": "SIGTERM"}}
+
+
+def test_a_drive_node_that_left_before_the_servo_ended_exits_4_naming_it():
+    # --drive canopen: the node killed mid-run; the servo's supervisor stopped on the lost heartbeat
+    s = _summary("supervisor: drive fault", codes={**CLEAN, "drive_node": -9}, stop_s=1.2)
+    early, rc = _verdict(s, node_left_first=True)
+    assert rc == EXIT_ENDED_EARLY and early == {"process": "drive_node",
+                                                "why": "exit code -9 before the servo ended",
+                                                "processes": {"drive_node": "exit code -9 before the servo ended"}}
+
+
+def test_a_drive_node_that_failed_at_its_stop_is_a_failure():
+    s = _summary(codes={**CLEAN, "drive_node": 1})
+    assert _verdict(s) == (None, EXIT_FAILED)
+    assert _verdict(_summary(codes={**CLEAN, "drive_node": 0})) == (None, EXIT_OK)
 
 
 def test_the_users_ctrl_c_is_130_and_not_an_early_end():
