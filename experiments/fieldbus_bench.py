@@ -20,7 +20,6 @@ import argparse
 import json
 import os
 import secrets
-import signal
 import subprocess
 import sys
 import time
@@ -203,15 +202,7 @@ def main(argv=None) -> int:
             bus.shutdown()
     finally:
         for pr in reversed(procs):
-            try:
-                pr.wait(2.0)
-            except subprocess.TimeoutExpired:
-                os.killpg(pr.pid, signal.SIGTERM)
-                try:
-                    pr.wait(3.0)
-                except subprocess.TimeoutExpired:
-                    os.killpg(pr.pid, signal.SIGKILL)
-                    pr.wait()
+            T.stop_process_group(pr, 2.0)
         if ns:
             T.remove_namespace(ns)
     print(json.dumps(res, indent=None if a.json else 1))

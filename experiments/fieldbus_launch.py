@@ -33,7 +33,7 @@ import numpy as np
 from servo_loop.fieldbus import transport as T
 from servo_loop.fieldbus.canopen_drive import REPORT_NAME, TIMES_NAME, CanopenDriveConfig
 
-NS_PREFIX = "spmcan-"
+NS_PREFIX = T.RUN_NS_PREFIX
 #: What spm launch sets unless the options say otherwise: the drive node stands in for drive hardware, and
 #: it and the master's receive thread run at SCHED_FIFO 20 (both block between frames, so they cannot
 #: starve the machine). At normal priority on this shared 2-core VM the node handled its SYNCs 17 ms
@@ -74,7 +74,7 @@ class FieldbusPlan:
         """The run's CAN bus: its namespace created (udp_multicast) for the run, removed after it."""
         made = False
         if self.spec.interface == "udp_multicast" and self.create_netns:
-            remove_stale_namespaces()
+            T.remove_stale_namespaces()
             made = T.create_namespace(self.spec.netns)
         try:
             yield self.spec
@@ -103,16 +103,6 @@ class FieldbusPlan:
             return None
         return {**os.environ, "SPM_SERVO_MAIN_CPU": str(self.cfg.servo_cpu)}
 
-
-def remove_stale_namespaces() -> None:
-    """Namespaces ``spmcan-<pid>-<hex>`` whose launcher is gone (killed before it could remove them)."""
-    if not os.path.isdir("/run/netns"):
-        return
-    for name in os.listdir("/run/netns"):
-        parts = name[len(NS_PREFIX):].split("-")
-        if name.startswith(NS_PREFIX) and len(parts) == 2 and parts[0].isdigit() \
-                and not os.path.exists(f"/proc/{parts[0]}"):
-            T.remove_namespace(name)
 
 
 def plan(drive: str, options: dict, period_ns: int, log=None) -> FieldbusPlan | None:

@@ -173,26 +173,16 @@ def _draw_group(run_dir: str, group, controller: str, s0_mps: float, applied_xy,
     return [str(p) for p in paths]
 
 
-def run_figures(run_dir: Path, controller: str, s0_mps: float, applied_xy, title: str, parallel: bool = False,
-                cols=None) -> list[Path]:
+def run_figures(run_dir: Path, controller: str, s0_mps: float, applied_xy, title: str, cols=None) -> list[Path]:
     """A run's seven figures (the paper's 4-7 and the three timing ones) into ``run_dir/plots``.
 
-    ``cols``: the run's record, if already loaded. With ``parallel``, half of them are drawn in a
-    second process (``spawn``: the caller may hold threads, e.g. zenoh's) while this one draws
-    the other half; on this shared 2-core VM under load the second process's start-up (numpy,
-    matplotlib) cost more than it saved (5.1-5.5 s against 3.4 s serial, 16 December), so it is
-    off by default. Returns the paths written.
+    ``cols``: the run's record, if already loaded. Drawn in this process, one after another:
+    3.4-4.1 s for all seven on this 2-core VM (16 December 2026). Half of them drawn in a second
+    (``spawn``) process was slower there, 5.1-5.5 s, its start-up (numpy, matplotlib) costing
+    more than it saved; so there is no parallel mode. Returns the paths written.
     """
-    import concurrent.futures
-    import multiprocessing
-
     a, b = FIGURE_GROUPS
-    if not parallel:
-        return [Path(p) for p in _draw_group(str(run_dir), a + b, controller, s0_mps, applied_xy, title, cols)]
-    with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-        other = pool.submit(_draw_group, str(run_dir), b, controller, s0_mps, applied_xy, title)
-        mine = _draw_group(str(run_dir), a, controller, s0_mps, applied_xy, title, cols)
-        return [Path(p) for p in mine + other.result()]
+    return [Path(p) for p in _draw_group(str(run_dir), a + b, controller, s0_mps, applied_xy, title, cols)]
 
 
 def _fig4(runs, names, styles, path, home) -> Path:

@@ -27,7 +27,6 @@ import dataclasses
 import json
 import os
 import secrets
-import signal
 import subprocess
 import sys
 import tempfile
@@ -40,22 +39,12 @@ from servo_loop.fieldbus.canopen_drive import CanopenDriveConfig, Cia402CanopenD
 from servo_loop.fieldbus.truth_ring import FILE_NAME as RING_FILE
 from spm_model import default_params
 
-NS_PREFIX = "spmcan-"
+NS_PREFIX = T.RUN_NS_PREFIX
 # SCHED_FIFO priority of the conformance rig's node and of the master's receive thread: both block between
 # frames. This VM is shared (load averages of 2-5 on 2 cores were seen while measuring); at normal priority
 # the node's SYNC waited 3 ms p50 for a CPU and most reads were stale. 0 turns it off.
 RT_PRIORITY = int(os.environ.get("SPM_CANOPEN_RT_PRIORITY", "20"))
 
-
-def remove_stale_namespaces() -> None:
-    """Namespaces ``spmcan-<pid>-<hex>`` whose creating process is gone (killed before it could clean up)."""
-    if not os.path.isdir("/run/netns"):
-        return
-    for name in os.listdir("/run/netns"):
-        parts = name[len(NS_PREFIX):].split("-")
-        if name.startswith(NS_PREFIX) and len(parts) == 2 and parts[0].isdigit() \
-                and not os.path.exists(f"/proc/{parts[0]}"):
-            T.remove_namespace(name)
 
 
 class Rig:
@@ -67,7 +56,7 @@ class Rig:
 
     def __init__(self, node_id: int = 2, run_dir: str | None = None, disturbance: str = "none",
                  rt_priority: int = 0, extra_args: tuple = ()):
-        remove_stale_namespaces()
+        T.remove_stale_namespaces()
         self.netns = f"{NS_PREFIX}{os.getpid()}-{secrets.token_hex(2)}"
         self.spec = T.TransportSpec(netns=self.netns, port=40000 + secrets.randbelow(20000))
         self.node_id = node_id
@@ -127,15 +116,7 @@ class Rig:
                 p.stdin.flush()
             except (OSError, ValueError):
                 pass
-            try:
-                p.wait(3.0)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGTERM)
-                try:
-                    p.wait(3.0)
-                except subprocess.TimeoutExpired:
-                    os.killpg(p.pid, signal.SIGKILL)
-                    p.wait()
+            T.stop_process_group(p, 3.0)
         T.remove_namespace(self.netns)
         if self._tmp is not None:
             self._tmp.cleanup()

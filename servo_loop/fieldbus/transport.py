@@ -40,6 +40,8 @@ DEFAULT_INTERFACE = "udp_multicast"
 DEFAULT_GROUP = "239.74.163.2"  # an administratively scoped IPv4 group (python-can's default)
 DEFAULT_UDP_PORT = 43113
 DEFAULT_NETNS = "spm-can"
+#: The prefix of the namespaces a run or a conformance rig creates for itself: ``spmcan-<pid>-<hex>``
+RUN_NS_PREFIX = "spmcan-"
 DEFAULT_CHANNELS = {"udp_multicast": DEFAULT_GROUP, "socketcan": "can0", "remote": "ws://127.0.0.1:54701/",
                     "virtual": "spm"}
 MULTICAST_ROUTE = "224.0.0.0/4"
@@ -245,6 +247,32 @@ def remove_namespace(name: str) -> None:
     """Remove the namespace ``name`` (a no-op when it is not there). Processes inside are the caller's to end."""
     if namespace_exists(name):
         _ip("netns", "del", name, check=False)
+
+
+def remove_stale_namespaces() -> None:
+    """Namespaces ``spmcan-<pid>-<hex>`` whose creating process is gone (killed before it could remove them)."""
+    if not os.path.isdir("/run/netns"):
+        return
+    for name in os.listdir("/run/netns"):
+        parts = name[len(RUN_NS_PREFIX):].split("-")
+        if name.startswith(RUN_NS_PREFIX) and len(parts) == 2 and parts[0].isdigit() \
+                and not os.path.exists(f"/proc/{parts[0]}"):
+            remove_namespace(name)
+
+
+def stop_process_group(p: subprocess.Popen, wait_s: float = 3.0) -> None:
+    """Wait up to ``wait_s`` for a process (a node, a bench side) to end, then SIGTERM its group, then SIGKILL it."""
+    import signal
+
+    try:
+        p.wait(wait_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGTERM)
+        try:
+            p.wait(3.0)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
 
 
 def namespace_interfaces(name: str) -> list[str]:

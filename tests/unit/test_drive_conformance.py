@@ -30,7 +30,7 @@ import numpy as np
 import pytest
 
 from hil.conformance import (ENV_VAR, EXPECTED_TRANSITIONS, ConformanceConfigError, DriveConformance,
-                               DriveUnderTest, Harness, all_factories, apply_known_deviations, as_drive_under_test, call_factory,
+                               DriveUnderTest, Harness, all_factories, as_drive_under_test, call_factory, conformance_fixtures,
                                factories_from_env, simulated_drive)
 from servo_loop.drive import Cia402StateMachine, DriveCommand, DriveState, FaultCode, N_AXES, Status
 
@@ -41,30 +41,8 @@ S, C = DriveState, DriveCommand
 _SPECS = all_factories()
 
 
-@pytest.fixture(params=_SPECS, ids=[s.name for s in _SPECS])
-def dut_spec(request):
-    return request.param
-
-
-@pytest.fixture
-def make_dut(dut_spec, request):
-    """``make_dut()``: a fresh, unopened :class:`Harness` from the factory; all are closed afterwards."""
-    apply_known_deviations(request, dut_spec)
-    made: list[Harness] = []
-
-    def make() -> Harness:
-        h = Harness(as_drive_under_test(call_factory(dut_spec.make)))
-        made.append(h)
-        return h
-
-    yield make
-    for h in made:
-        h.close()
-
-
-@pytest.fixture
-def dut(make_dut) -> Harness:
-    return make_dut()
+# the same fixtures as `spm drive-check`'s (one definition, hil.conformance.conformance_fixtures)
+dut_spec, make_dut, dut = conformance_fixtures(_SPECS)
 
 
 class TestDriveConformance(DriveConformance):
