@@ -225,6 +225,8 @@ def launch(opts: LaunchOptions, log=lambda s: print(s, file=sys.stderr), watch=N
     with contextlib.ExitStack() as stack:
         _catch_signals(stack, interrupted)
         t_start = time.monotonic()
+        log(f"spm launch: starting the dynamics server and the servo{' and the drive node' if fieldbus else ''} "
+            f"(3-4 s with the kernels compiled by make install; without, numba compiles them first) ...")
         node = _start_drive_node(stack, fieldbus, run_dir, opts) if fieldbus is not None else None
         server = stack.enter_context(Child("dynamics_server", server_argv, run_dir))
         ready_s = server.wait_event("ready", opts.ready_timeout_s)
