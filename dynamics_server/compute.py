@@ -58,6 +58,27 @@ def dynamics_from_legs(model, legs, rates, guess, gvec, tol_m, max_iter, pose, t
     return it, res, ok, rc
 
 
+_K, COMPUTE_WORK = work_offsets(("fk", kin.FK_WORK_SIZE), ("dyn", dyn.DYN_WORK_SIZE), ("tmp", TMP_SIZE))
+_K_FK, _K_DYN, _K_TMP = _K["fk"], _K["dyn"], _K["tmp"]
+
+
+@njit(cache=True, nogil=True)
+def dynamics_from_legs_packed(model, legs, rates, guess, gvec, tol_m, max_iter, pose, twist, M, V, G, J, work, piv):
+    """``dynamics_from_legs`` with its three scratch areas in one buffer (``COMPUTE_WORK`` float64), and the
+    warm start ``guess`` moved to the new pose when the result is valid (converged, ``rcond > 0``).
+
+    One call and three array arguments fewer per computation (numba unboxes each argument of
+    each call); the same kernel, so the same numbers.
+    """
+    it, res, ok, rc = dynamics_from_legs(model, legs, rates, guess, gvec, tol_m, max_iter, pose, twist, M, V, G, J,
+                                         work[_K_FK:_K_FK + kin.FK_WORK_SIZE], piv,
+                                         work[_K_DYN:_K_DYN + dyn.DYN_WORK_SIZE], work[_K_TMP:_K_TMP + TMP_SIZE])
+    if ok and rc > 0.0:
+        for k in range(6):
+            guess[k] = pose[k]
+    return it, res, ok, rc
+
+
 class DynamicsComputer:
     """The constant model plus the server's work area and warm-start memory; results in ``data``."""
 
@@ -69,22 +90,31 @@ class DynamicsComputer:
         self.max_iter = int(max_iter)
         self.guess = self.model.home.copy()
         self.data = self.model.create_data()  # pose, twist, M, V, G, J and the FK's outcome
-        self._fk = np.zeros(kin.FK_WORK_SIZE)
+        self._work = np.zeros(COMPUTE_WORK)  # the kernel's scratch: FK, dynamics, geometry
         self._piv = np.zeros(6, dtype=np.int64)
-        self._dyn = np.zeros(dyn.DYN_WORK_SIZE)
-        self._tmp = np.zeros(TMP_SIZE)
 
     def compute(self, legs: np.ndarray, rates: np.ndarray) -> bool:
         """Fill ``data`` from measured legs (m) and rates (m/s); True when valid. Warm-starts from the last good pose."""
         d = self.data
-        it, res, ok, rc = dynamics_from_legs(self.vector, legs, rates, self.guess, self.gvec, self.tol_m,
-                                             self.max_iter, d.pose, d.twist, d.M, d.V, d.G, d.J, self._fk, self._piv,
-                                             self._dyn, self._tmp)
+        it, res, ok, rc = dynamics_from_legs_packed(self.vector, legs, rates, self.guess, self.gvec, self.tol_m,
+                                                    self.max_iter, d.pose, d.twist, d.M, d.V, d.G, d.J, self._work,
+                                                    self._piv)
         d.fk_iterations, d.fk_residual_m, d.fk_converged, d.rcond = int(it), float(res), bool(ok), float(rc)
-        valid = bool(ok) and rc > 0.0
-        if valid:
-            self.guess[:] = d.pose
-        return valid
+        return bool(ok) and rc > 0.0
+
+    def compute_into(self, legs: np.ndarray, rates: np.ndarray, out) -> bool:
+        """``compute``, the terms written straight into ``out`` (a ``DynamicsSnapshot`` or ``DynamicsData``:
+        ``pose``, ``twist``, ``M``, ``V``, ``G``, ``J`` and the FK's outcome) instead of ``data``.
+
+        The same kernel and warm start as ``compute``: the snapshot gets the numbers ``set_terms``
+        would have copied from ``data``, without the copy. ``data`` is left as it was; ``out``'s
+        terms are meaningful only when this returns True.
+        """
+        it, res, ok, rc = dynamics_from_legs_packed(self.vector, legs, rates, self.guess, self.gvec, self.tol_m,
+                                                    self.max_iter, out.pose, out.twist, out.M, out.V, out.G, out.J,
+                                                    self._work, self._piv)
+        out.fk_iterations, out.fk_residual_m, out.fk_converged = int(it), float(res), bool(ok)
+        return bool(ok) and rc > 0.0
 
     def reset(self) -> None:
         self.guess[:] = self.model.home

@@ -97,18 +97,19 @@ class SimulatedLink(DynamicsLink):
         if deliver_ns is None:
             deliver_ns = end_ns
         seq_s, sample_ns, legs, rates = src
-        c = self.computer
-        ok = c.compute(legs, rates)
+        # snapshots are recycled: the servo copies what it accepts, so a delivered one is free again;
+        # the computation writes into it directly (what ``set_terms`` would copy from the computer's data)
+        free = self._free
+        snap = free.pop() if free else DynamicsSnapshot.empty()
+        ok = self.computer.compute_into(legs, rates, snap)
         counts = self._counts
         counts["computed"] += 1
         if not ok:
             counts["fk_failed"] += 1
+            free.append(snap)
             return
-        # snapshots are recycled: the servo copies what it accepts, so a delivered one is free again
-        snap = self._free.pop() if self._free else DynamicsSnapshot.empty()
         snap.run_id, snap.seq, snap.state_seq, snap.state_sample_time_ns = self.run_id, self.seq, seq_s, sample_ns
         snap.compute_start_ns, snap.compute_end_ns, snap.publish_time_ns = start_ns, end_ns, end_ns
-        snap.set_terms(c.data)
         snap.server_id = "sim"
         heapq.heappush(self._pending, (deliver_ns, self.seq, snap))
         self.seq += 1

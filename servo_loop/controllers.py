@@ -36,6 +36,7 @@ import numpy as np
 from numba import njit
 
 from spm_model import OptionError, ParameterError
+from spm_model.layout import work_offsets
 
 CONVENTIONAL, ENHANCED, PID = 0, 1, 2
 KINDS = {"conventional": CONVENTIONAL, "enhanced": ENHANCED, "pid": PID}
@@ -192,18 +193,39 @@ def controller_update(kind, gains, state, t_s, dt_s, l, ld, l_d, ld_d, ldd_d, M,
         u[j] = acc_j - gains[G_K, j] * sat(s[j] / gains[G_S0, j]) + V[j] + G[j]
 
 
+# The controller's own arrays live in one buffer (``Controller._buf``), so that the per-tick call hands the
+# kernel one array for five (numba unboxes every argument of every call).
+_B, CONTROLLER_BUF = work_offsets(("gains", N_GAINS * 6), ("state", STATE_SIZE), ("u", 6), ("s", 6), ("phi", 6))
+_B_GAINS, _B_STATE, _B_U, _B_S, _B_PHI = _B["gains"], _B["state"], _B["u"], _B["s"], _B["phi"]
+
+
+@njit(cache=True, nogil=True)
+def controller_update_packed(kind, buf, t_s, dt_s, l, ld, l_d, ld_d, ldd_d, M, V, G, pid_int_limit_n):
+    """``controller_update`` with the gains, the state and the three outputs taken from the controller's one
+    buffer (``CONTROLLER_BUF`` float64): the same kernel, so the same numbers."""
+    controller_update(kind, buf[_B_GAINS:_B_GAINS + N_GAINS * 6].reshape(N_GAINS, 6), buf[_B_STATE:_B_STATE + STATE_SIZE],
+                      t_s, dt_s, l, ld, l_d, ld_d, ldd_d, M, V, G, pid_int_limit_n, buf[_B_U:_B_U + 6],
+                      buf[_B_S:_B_S + 6], buf[_B_PHI:_B_PHI + 6])
+
+
 class Controller:
-    """A controller: constant gains plus preallocated state; ``update`` is allocation-free."""
+    """A controller: constant gains plus preallocated state; ``update`` is allocation-free.
+
+    ``gains``, ``state``, ``u``, ``s`` and ``phi_hat`` are views into one buffer (``_buf``): assign
+    into them (``c.state[:] = ...``), never rebind them.
+    """
 
     def __init__(self, config: ControllerConfig):
         self.config = config
         self.kind = KINDS[config.kind]
-        self.gains = config.gains()
-        self.state = np.zeros(STATE_SIZE)
+        self._buf = buf = np.zeros(CONTROLLER_BUF)
+        self.gains = buf[_B_GAINS:_B_GAINS + N_GAINS * 6].reshape(N_GAINS, 6)
+        self.gains[:] = config.gains()
+        self.state = buf[_B_STATE:_B_STATE + STATE_SIZE]
         self.pid_int_limit_n = float(config.pid.integral_limit_n)
-        self.u = np.zeros(6)
-        self.s = np.zeros(6)
-        self.phi_hat = np.zeros(6)
+        self.u = buf[_B_U:_B_U + 6]
+        self.s = buf[_B_S:_B_S + 6]
+        self.phi_hat = buf[_B_PHI:_B_PHI + 6]
 
     @property
     def name(self) -> str:
@@ -222,6 +244,6 @@ class Controller:
         return int(self.state[S_REENTRIES])
 
     def update(self, t_s, dt_s, l, ld, l_d, ld_d, ldd_d, M, V, G) -> np.ndarray:
-        controller_update(self.kind, self.gains, self.state, t_s, dt_s, l, ld, l_d, ld_d, ldd_d, M, V, G,
-                          self.pid_int_limit_n, self.u, self.s, self.phi_hat)
+        controller_update_packed(self.kind, self._buf, t_s, dt_s, l, ld, l_d, ld_d, ldd_d, M, V, G,
+                                 self.pid_int_limit_n)
         return self.u

@@ -56,7 +56,7 @@ from .histograms import LoopHistograms
 from .rearm import Rearm, RearmAction, RearmPolicy
 from .record import COLUMNS, INDEX, Record, block
 from .startup_dynamics import StartupDynamics
-from .supervisor import Supervisor, SupervisorLimits, leg_checks
+from .supervisor import Supervisor, SupervisorLimits, leg_checks, leg_checks_packed
 from .trajectory import LegTrajectory
 from .velocity import DEFAULT_CUTOFF_HZ, VelocityEstimator
 from .view import TickView
@@ -173,6 +173,24 @@ def pack_row(row, legs0, l, ld, l_d, ld_d, s, u, phi, pose0, pose_des, w0, J, M,
     else:
         for j in range(6):
             row[w0 + j] = 0.0
+
+
+@njit(cache=True, nogil=True)
+def pack_tick_row(row, t_s, k, late_ns, dt_s, c0, c1, c2, c3, c4, c5, legs0, l, ld, l_d, ld_d, s, u, phi, pose0,
+                  pose_des, w0, J, M, estimate):
+    """The tick's first ten columns (time, index, lateness, period, stage times from ``perf_counter_ns`` stamps
+    ``c0..c5``), then ``pack_row``: one call for the row's numeric body."""
+    row[0] = t_s
+    row[1] = k
+    row[2] = late_ns * 1e-3
+    row[3] = dt_s * 1e6
+    row[4] = (c1 - c0) * 1e-3
+    row[5] = (c2 - c1) * 1e-3
+    row[6] = (c3 - c2) * 1e-3
+    row[7] = (c4 - c3) * 1e-3
+    row[8] = (c5 - c4) * 1e-3
+    row[9] = (c5 - c0) * 1e-3
+    pack_row(row, legs0, l, ld, l_d, ld_d, s, u, phi, pose0, pose_des, w0, J, M, estimate)
 
 
 @dataclass
@@ -322,10 +340,12 @@ class ServoLoop:
             z6 = np.zeros(6)
             leg_checks(np.zeros(6, dtype=np.int64), np.zeros(6, dtype=np.int64), True, z6, z6, z6, z6, z6, 1e-6,
                        1e-3, 0.0, -1.0, 1.0, 1.0, 1.0, 1.0, 1.0, np.full(6, np.nan), np.zeros(3))
+            leg_checks_packed(np.zeros(6, dtype=np.int64), np.zeros(6, dtype=np.int64), True, z6, z6, z6, z6, 1e-6,
+                              1e-3, 0.0, self.supervisor._limits.copy(), np.full(6, np.nan), np.zeros(3))
         row = np.zeros(len(COLUMNS))
         for est in (True, False):
-            pack_row(row, _LEGS0, self.l_d, self.l_d, self.l_d, self.l_d, self.l_d, self.l_d, self.l_d, _POSE_DES0,
-                     self.l_d, _W_HAT0, d.J, d.M, est)
+            pack_tick_row(row, 0.0, 0, 0, 0.0, 0, 0, 0, 0, 0, 0, _LEGS0, self.l_d, self.l_d, self.l_d, self.l_d,
+                          self.l_d, self.l_d, self.l_d, _POSE_DES0, self.l_d, _W_HAT0, d.J, d.M, est)
         self.startup.at_start(DynamicsData(), traj.l[0])
         self.drive.warm_up()
 
@@ -496,12 +516,10 @@ class ServoLoop:
             stats.stalls += 1
             stats.longest_stall_ms = max(stats.longest_stall_ms, late * 1e-6)
         row = self.row
-        row[0:10] = (t_s, k, late * 1e-3, dt * 1e6, (c1 - c0) * 1e-3, (c2 - c1) * 1e-3, (c3 - c2) * 1e-3,
-                     (c4 - c3) * 1e-3, (c5 - c4) * 1e-3, (c5 - c0) * 1e-3)
         i = min(int(round(t_des / traj.period_s)), traj.n - 1)
         d = active.data
-        pack_row(row, _LEGS0, sample.position_m, rates, l_d, ld_d, ctl.s, u, ctl.phi_hat, _POSE_DES0,
-                 traj.pose[i], _W_HAT0, d.J, d.M, ctl.kind == ENHANCED)
+        pack_tick_row(row, t_s, k, late, dt, c0, c1, c2, c3, c4, c5, _LEGS0, sample.position_m, rates, l_d, ld_d,
+                      ctl.s, u, ctl.phi_hat, _POSE_DES0, traj.pose[i], _W_HAT0, d.J, d.M, ctl.kind == ENHANCED)
         pns = self.prepare_ns
         row[_SNAP_SEQ:_TAIL_END] = (
             active.seq, active.state_seq, (sample.sample_time_ns - active.state_sample_time_ns) * 1e-6, active.status,

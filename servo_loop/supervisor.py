@@ -147,6 +147,24 @@ def leg_checks(counts, prev_counts, primed, position, vel, l_d, ld_d, u, q, dt_s
     return False
 
 
+#: ``Supervisor._limits``: the per-leg checks' constant limits, in this order, in one array.
+LIM_LO, LIM_HI, LIM_SPEED, LIM_ERR, LIM_FROZEN_S, LIM_FROZEN_RATE, LIM_PERIOD, N_LIMITS = range(8)
+
+
+@njit(cache=True, nogil=True)
+def leg_checks_packed(counts, prev_counts, primed, position, vel, l_d, ld_d, q, dt_s, t_s, limits, frozen_since,
+                      out):
+    """``leg_checks`` with its constant limits from one array (``LIM_*``) and ``max(dt_s, period)`` taken here.
+
+    Eleven arguments fewer per tick than ``leg_checks`` (numba unboxes each); the same checks in
+    the same order. ``u`` is not needed (``leg_checks`` does not read it).
+    """
+    dt = limits[LIM_PERIOD] if limits[LIM_PERIOD] > dt_s else dt_s  # Python's max(dt_s, period), NaN and all
+    return leg_checks(counts, prev_counts, primed, position, vel, l_d, ld_d, vel, q, dt, t_s, limits[LIM_LO],
+                      limits[LIM_HI], limits[LIM_SPEED], limits[LIM_ERR], limits[LIM_FROZEN_S],
+                      limits[LIM_FROZEN_RATE], frozen_since, out)
+
+
 class Verdict:
     """The supervisor's judgement, preallocated and updated in place by ``Supervisor.check``.
 
@@ -214,6 +232,10 @@ class Supervisor:
         self._last_misses = 0
         self.verdict = Verdict()
         self.breaches = 0
+        self._limits = np.zeros(N_LIMITS)
+        self._limits[[LIM_LO, LIM_HI, LIM_SPEED, LIM_ERR, LIM_FROZEN_S, LIM_FROZEN_RATE, LIM_PERIOD]] = (
+            self.lo, self.hi, limits.max_leg_speed_mps, limits.max_tracking_error_m, limits.frozen_encoder_s,
+            limits.frozen_min_rate_mps, period_s)
         self.reset(0)
 
     def reset(self, deadline_misses: int) -> None:
@@ -267,9 +289,8 @@ class Supervisor:
         if misses > lim.max_consecutive_misses:
             return self._breach(StopReason.CONSECUTIVE_MISSES, -1, misses, t_s, hold_force_n)
         out = self._out
-        if leg_checks(counts, self._prev_counts, self._primed, position_m, rates_mps, l_d, ld_d, u, metres_per_count,
-                      max(dt_s, self.period_s), t_s, self.lo, self.hi, lim.max_leg_speed_mps, lim.max_tracking_error_m,
-                      lim.frozen_encoder_s, lim.frozen_min_rate_mps, self._frozen_since, out):
+        if leg_checks_packed(counts, self._prev_counts, self._primed, position_m, rates_mps, l_d, ld_d, metres_per_count,
+                             dt_s, t_s, self._limits, self._frozen_since, out):
             return self._breach(int(out[0]), int(out[1]), float(out[2]), t_s, hold_force_n)
         self._primed = True
         # Counted in ticks, not wall time: after a stall of the machine the controller catches up
