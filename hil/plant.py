@@ -361,7 +361,7 @@ class Plant:
         f = plant_advance_two_packed(self.vector, self._buf, self.t_s, dt1_s, mode1, u1, dt2_s, mode2, u2,
                                      self._max_sub_s, self._amp_tau_s, d.sines, d.table_t, d.table_v, self.hard_min,
                                      self.hard_max, self._piv, lengths_out)
-        self.t_s += max(dt1_s, 0.0) + max(dt2_s, 0.0)
+        self.t_s += (0.0 if 0.0 > dt1_s else dt1_s) + (0.0 if 0.0 > dt2_s else dt2_s)  # max(dt, 0.0), NaN and all
         self.flags |= f
         return f
 

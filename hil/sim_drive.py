@@ -146,6 +146,8 @@ class SimulatedDrive(Drive):
                 self._advance_segments(t_trip)
             self.watchdog_trips += 1
             self._fault_reaction(FaultCode.COMMUNICATION)
+        if self._t_switch is None and self._t_ns is not None and now_ns <= self._t_ns:
+            return  # nothing to integrate (a read right after prepare): as _advance_segments would, one call sooner
         self._advance_segments(now_ns)
 
     def _fault_reaction(self, code: FaultCode) -> None:
@@ -171,19 +173,24 @@ class SimulatedDrive(Drive):
             return  # nothing to integrate (a read right after prepare): the state and its leg lengths stand
         dt1 = 0.0
         mode1 = self._mode
+        t_ns = self._t_ns
         if self._t_switch is not None:  # a command latched since the last advance
             ts = min(self._t_switch, now_ns)
-            dt1 = max(0, ts - self._t_ns) * 1e-9
-            self._u_old[:] = self._u
-            self._u[:] = self._u_next
+            dt1 = max(0, ts - t_ns) * 1e-9
+            self._u_old[...] = self._u
+            self._u[...] = self._u_next
             self._t_switch = None
             self._mode = TORQUE  # the first command after enabling releases the brakes
-            t_from = max(ts, self._t_ns)
+            t_from = max(ts, t_ns)
         else:
-            t_from = self._t_ns
-        dt2 = max(0, now_ns - t_from) * 1e-9
+            t_from = t_ns
+        d = now_ns - t_from
+        dt2 = d * 1e-9 if d > 0 else 0.0  # max(0, d) * 1e-9
         flags = self.plant.advance_two(dt1, mode1, self._u_old, dt2, self._mode, self._u, self._lengths)
-        self._t_ns = max(now_ns, self._t_ns)
+        if now_ns > t_ns:
+            self._t_ns = now_ns
+        if not flags:
+            return
         if flags & (FLAG_OVER_TRAVEL | FLAG_NUMERIC):
             if flags & FLAG_OVER_TRAVEL:
                 self.over_travel_events += 1

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from spm_model import DynamicsData, copy_terms
 
 NONE, INITIAL, FRESH, STALE, FALLBACK = 0, 1, 2, 3, 4
@@ -30,6 +32,8 @@ class ActiveDynamics:
         self.received_ns = 0
         self.transport_ns = 0
         self.compute_ns = 0
+        # seq, state_seq, transport and compute times (us) as the record's row takes them (floats), set with them
+        self.row_ids = np.array([-1.0, -1.0, 0.0, 0.0])
         self.server_id = ""
         self.status = NONE
         self.stale_after_ns = stale_after_ms * 1e6
@@ -53,6 +57,11 @@ class ActiveDynamics:
         self.received_ns = now_ns
         self.transport_ns = now_ns - snap.publish_time_ns
         self.compute_ns = snap.compute_end_ns - snap.compute_start_ns
+        ids = self.row_ids
+        ids[0] = self.seq
+        ids[1] = self.state_seq
+        ids[2] = self.transport_ns * 1e-3
+        ids[3] = self.compute_ns * 1e-3
         self.accepted += 1
 
     def refresh_status(self, sample_time_ns: int) -> int:

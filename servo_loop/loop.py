@@ -177,9 +177,17 @@ def pack_row(row, legs0, l, ld, l_d, ld_d, s, u, phi, pose0, pose_des, w0, J, M,
 
 @njit(cache=True, nogil=True)
 def pack_tick_row(row, t_s, k, late_ns, dt_s, c0, c1, c2, c3, c4, c5, legs0, l, ld, l_d, ld_d, s, u, phi, pose0,
-                  pose_des, w0, J, M, estimate):
-    """The tick's first ten columns (time, index, lateness, period, stage times from ``perf_counter_ns`` stamps
-    ``c0..c5``), then ``pack_row``: one call for the row's numeric body."""
+                  pose_des, w0, J, M, estimate, ids, age_ms, dyn_status, drive_state, st_read, st_write, misses,
+                  reason, new, wake, pns):
+    """The tick's row but for the truth and the CPU times, in one call.
+
+    The first ten columns (time, index, lateness, period, stage times from ``perf_counter_ns``
+    stamps ``c0..c5``), ``pack_row``'s blocks, then the snapshot and status columns from
+    ``snap_seq`` to ``prepare_us``: ``ids`` is ``ActiveDynamics.row_ids`` (snapshot seq, state
+    seq, transport and compute us, as floats), ``age_ms`` the staleness, the transport and
+    compute times only on a ``new`` snapshot (NaN otherwise), ``pns`` the prepare time in ns
+    (negative: not called, NaN).
+    """
     row[0] = t_s
     row[1] = k
     row[2] = late_ns * 1e-3
@@ -191,6 +199,20 @@ def pack_tick_row(row, t_s, k, late_ns, dt_s, c0, c1, c2, c3, c4, c5, legs0, l, 
     row[8] = (c5 - c4) * 1e-3
     row[9] = (c5 - c0) * 1e-3
     pack_row(row, legs0, l, ld, l_d, ld_d, s, u, phi, pose0, pose_des, w0, J, M, estimate)
+    row[_SNAP_SEQ] = ids[0]
+    row[_SNAP_SEQ + 1] = ids[1]
+    row[_SNAP_SEQ + 2] = age_ms
+    row[_SNAP_SEQ + 3] = dyn_status
+    row[_SNAP_SEQ + 4] = drive_state
+    row[_SNAP_SEQ + 5] = st_read
+    row[_SNAP_SEQ + 6] = st_write
+    row[_SNAP_SEQ + 7] = misses
+    row[_SNAP_SEQ + 8] = reason
+    row[_SNAP_SEQ + 9] = 1.0 if new else 0.0
+    row[_SNAP_SEQ + 10] = ids[2] if new else np.nan
+    row[_SNAP_SEQ + 11] = ids[3] if new else np.nan
+    row[_SNAP_SEQ + 12] = wake
+    row[_SNAP_SEQ + 13] = pns * 1e-3 if pns >= 0 else np.nan
 
 
 @dataclass
@@ -345,7 +367,8 @@ class ServoLoop:
         row = np.zeros(len(COLUMNS))
         for est in (True, False):
             pack_tick_row(row, 0.0, 0, 0, 0.0, 0, 0, 0, 0, 0, 0, _LEGS0, self.l_d, self.l_d, self.l_d, self.l_d,
-                          self.l_d, self.l_d, self.l_d, _POSE_DES0, self.l_d, _W_HAT0, d.J, d.M, est)
+                          self.l_d, self.l_d, self.l_d, _POSE_DES0, self.l_d, _W_HAT0, d.J, d.M, est,
+                          np.zeros(4), 0.0, 0, 0, 0, 0, 0, 0, est, 0, -1 if est else 0)
         self.startup.at_start(DynamicsData(), traj.l[0])
         self.drive.warm_up()
 
@@ -478,13 +501,13 @@ class ServoLoop:
             if self.compensator is not None and active.status != NONE else active.data
         u = ctl.update(t_s, dt, sample.position_m, rates, l_d, ld_d, ldd_d, terms.M, terms.V, terms.G)
         sup = self.supervisor
+        age_ms = (sample.sample_time_ns - active.state_sample_time_ns) * 1e-6  # the staleness of the terms in use
         if sup is not None:
             if sup.verdict.stop:
                 self._after_stop(t_s)
             else:
                 v = sup.check(t_s, sample.counts, sample.position_m, rates, l_d, ld_d, u, dts,
-                              drive.state, drive.fault_code, self.last_write_status,
-                              (sample.sample_time_ns - active.state_sample_time_ns) * 1e-6, self.stats.deadline_misses,
+                              drive.state, drive.fault_code, self.last_write_status, age_ms, self.stats.deadline_misses,
                               drive.metres_per_count, active.data.G)
                 if v.new:
                     self._note_stop_snapshot(sample.sample_time_ns)
@@ -519,14 +542,10 @@ class ServoLoop:
         i = min(int(round(t_des / traj.period_s)), traj.n - 1)
         d = active.data
         pack_tick_row(row, t_s, k, late, dt, c0, c1, c2, c3, c4, c5, _LEGS0, sample.position_m, rates, l_d, ld_d,
-                      ctl.s, u, ctl.phi_hat, _POSE_DES0, traj.pose[i], _W_HAT0, d.J, d.M, ctl.kind == ENHANCED)
-        pns = self.prepare_ns
-        row[_SNAP_SEQ:_TAIL_END] = (
-            active.seq, active.state_seq, (sample.sample_time_ns - active.state_sample_time_ns) * 1e-6, active.status,
-            state.drive_state, int(st_read), int(st_write), stats.deadline_misses,
-            0 if sup is None else sup.verdict.reason, 1.0 if new else 0.0,
-            active.transport_ns * 1e-3 if new else _NAN, active.compute_ns * 1e-3 if new else _NAN, wake,
-            pns * 1e-3 if pns >= 0 else _NAN)
+                      ctl.s, u, ctl.phi_hat, _POSE_DES0, traj.pose[i], _W_HAT0, d.J, d.M, ctl.kind == ENHANCED,
+                      active.row_ids, age_ms, active.status, state.drive_state, int(st_read), int(st_write),
+                      stats.deadline_misses, 0 if sup is None else int(sup.verdict.reason), new, wake,
+                      self.prepare_ns)
         if cpu is not None:
             row[_CPU0:_CPU0 + 3] = ((u2 - u0) * 1e-3, (u3 - u2) * 1e-3, (u5 - u0) * 1e-3)
         if self.truth is not None:

@@ -126,10 +126,23 @@ def test_packed_leg_checks_is_leg_checks_with_the_limits_and_max_dt(dcounts, pri
 
 
 @given(st.floats(0.0, 10.0), st.integers(0, 10**6), st.integers(0, 10**9), st.floats(0.0, 1.0),
-       st.lists(st.integers(0, 10**12), min_size=6, max_size=6), st.booleans(), vec(6))
-def test_pack_tick_row_is_the_first_ten_columns_then_pack_row(t_s, k, late, dt, stamps, est, x):
-    from servo_loop.loop import _LEGS0, _POSE_DES0, _W_HAT0, pack_row, pack_tick_row
+       st.lists(st.integers(0, 10**12), min_size=6, max_size=6), st.booleans(), vec(6),
+       st.lists(st.integers(-1, 2**62), min_size=4, max_size=4), st.floats(-1e3, 1e6), st.integers(0, 4),
+       st.lists(st.integers(0, 2**15), min_size=5, max_size=5), st.booleans(), st.integers(0, 2**62),
+       st.integers(-1, 10**7))
+def test_pack_tick_row_is_the_numpy_assignments_around_pack_row(t_s, k, late, dt, stamps, est, x, ids, age, status,
+                                                                 ints, new, wake, pns):
+    from servo_loop.active_dynamics import ActiveDynamics
+    from servo_loop.loop import _LEGS0, _POSE_DES0, _SNAP_SEQ, _TAIL_END, _W_HAT0, pack_row, pack_tick_row
     from servo_loop.record import COLUMNS
+    from protocol.messages import DynamicsSnapshot
+
+    act = ActiveDynamics()
+    snap = DynamicsSnapshot.empty()
+    snap.seq, snap.state_seq, snap.publish_time_ns, snap.compute_start_ns, snap.compute_end_ns = \
+        ids[0], ids[1], 5, ids[2] % 10**9, ids[2] % 10**9 + ids[3] % 10**7
+    act.accept(snap, 5 + ids[3])
+    drive_state, st_read, st_write, misses, reason = ints
 
     c0, c1, c2, c3, c4, c5 = sorted(stamps)
     vs = [x * (i + 1) for i in range(8)]
@@ -138,8 +151,12 @@ def test_pack_tick_row_is_the_first_ten_columns_then_pack_row(t_s, k, late, dt, 
     ref[0:10] = (t_s, k, late * 1e-3, dt * 1e6, (c1 - c0) * 1e-3, (c2 - c1) * 1e-3, (c3 - c2) * 1e-3,
                  (c4 - c3) * 1e-3, (c5 - c4) * 1e-3, (c5 - c0) * 1e-3)
     pack_row(ref, _LEGS0, *vs[:7], _POSE_DES0, vs[7], _W_HAT0, J, M, est)
+    ref[_SNAP_SEQ:_TAIL_END] = (
+        act.seq, act.state_seq, age, status, drive_state, st_read, st_write, misses, reason, 1.0 if new else 0.0,
+        act.transport_ns * 1e-3 if new else np.nan, act.compute_ns * 1e-3 if new else np.nan, wake,
+        pns * 1e-3 if pns >= 0 else np.nan)
     pack_tick_row(row, t_s, k, late, dt, c0, c1, c2, c3, c4, c5, _LEGS0, *vs[:7], _POSE_DES0, vs[7], _W_HAT0, J, M,
-                  est)
+                  est, act.row_ids, age, status, drive_state, st_read, st_write, misses, reason, new, wake, pns)
     assert row.tobytes() == ref.tobytes()
 
 
