@@ -345,6 +345,7 @@ class Cia402CanopenDrive(Drive):
         self.budget = self.cfg.budget()
         self._per_newton = 1000.0 / self.rated_force_n
         self._net = self._node = self._master = None
+        self._switch_interval = None  # the interpreter's GIL switch interval while open lowered it, to restore at close
         self._operational = False
         self._state = S.NOT_READY_TO_SWITCH_ON
         self._axis_state = [S.NOT_READY_TO_SWITCH_ON] * M.N_AXES
@@ -626,7 +627,7 @@ class Cia402CanopenDrive(Drive):
     def _disconnect(self) -> None:
         net, self._net, self._node, self._master = self._net, None, None, None
         self._operational = False
-        if getattr(self, "_switch_interval", None) is not None:
+        if self._switch_interval is not None:
             sys.setswitchinterval(self._switch_interval)
             self._switch_interval = None
         if net is None:
