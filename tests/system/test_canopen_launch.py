@@ -24,6 +24,7 @@ import pytest
 
 from experiments import metrics
 from experiments.fieldbus_launch import node_events
+from hil.plant import PlantConfig
 from servo_loop.record import COLUMNS, load_record
 from tests.support.processes import MAX_STALL_MS, retry_spoiled_in, stall_spoiled
 
@@ -47,19 +48,25 @@ def _netns_list() -> str:
 
 
 def _spoiled(sj: dict, run: Path, expected_stop: str = "ok") -> bool:
-    """A run this VM spoiled: a stall beyond MAX_STALL_MS, or a stop other than the expected one that a stall
-    caused, or that came in a run that missed more than 1% of its deadlines."""
+    """A run this VM spoiled: a stall beyond MAX_STALL_MS; a stop other than the expected one that a stall
+    caused or that came in a run missing more than 1% of its deadlines; a clean run missing that many.
+
+    The misses rule judges a run by what it is for: a fault run that stopped as expected is not
+    spoiled by the misses around its stop (a servo stopped at ~1.1 s, after its ~1,100 ticks,
+    missed 10-23 deadlines, 1-2%, on a quiet machine, 16 December 2026).
+    """
     st = sj.get("stalls") or {}
     if (st.get("longest_ms") or 0.0) > MAX_STALL_MS:
         return True
-    if (sj.get("deadline_misses") or 0) > MISSES_SPOIL * max(1, sj.get("ticks") or 0):
-        # the machine did not run the servo on time (other users' load): late wake-ups leave no time to prepare
-        # the SYNC, the reads go stale, the timing figures are the machine's, and the control degrades until
-        # the supervisor may stop the platform
-        return True
+    # the machine did not run the servo on time (other users' load): late wake-ups leave no time to prepare
+    # the SYNC, the reads go stale, the timing figures are the machine's, and the control degrades until
+    # the supervisor may stop the platform
+    late = (sj.get("deadline_misses") or 0) > MISSES_SPOIL * max(1, sj.get("ticks") or 0)
     reason = (sj.get("supervisor") or {}).get("reason", "ok")
     if reason == expected_stop:
-        return False
+        return late and expected_stop == "ok"  # a clean run's timing figures need a run kept on time
+    if late:
+        return True
     if reason == "drive fault":  # only if a stall came just before it, in the servo or in the node
         stopped = [e for e in node_events(run) if e.get("event") == "stopped"]
         return bool(stopped and stopped[-1].get("stalls")) or \
@@ -229,7 +236,10 @@ def test_a_killed_servo_lets_the_node_stop_the_axes_itself_with_the_brakes_on(se
     assert 0.0 < reacted_ms <= 21.0, reacted_ms
     assert len(rest) == 1 and rest[0]["brakes"] is True and rest[0]["state"] == "FAULT"
     assert rest[0]["leg_speed_max_mps"] == 0.0 and rest[0]["t_ns"] > lost[0]["t_ns"]
-    assert rest[0]["after_ms"] < 500.0  # the quick-stop ramp, then the brakes
+    # the quick-stop ramp, then the brakes once every leg has rested below 5 mm/s for 5 ms (hil/plant.py), before
+    # the ramp's timeout would have forced them: how long the hold takes to settle depends on where in the
+    # trajectory and the disturbance the master died (61, 62, 241, 244, 905 ms in five launches, 16 December)
+    assert rest[0]["after_ms"] < PlantConfig().quick_stop_timeout_s * 1e3 - 100.0
     s = res["summary"]
     assert s["exit_codes"]["servo"] == -signal.SIGKILL and s["exit_codes"]["drive_node"] == 0
     assert res["rc"] == 4 and s["ended_early"]["process"] == "servo"
