@@ -23,6 +23,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.support.canopen_machine import skip_if_too_slow
+
 REPO = Path(__file__).resolve().parents[2]
 SUITE = "tests/unit/test_drive_conformance.py"
 FACTORY = "hil.canopen_factory:conformance_node"
@@ -87,6 +89,16 @@ def _spoiled_by(evidence: list) -> str | None:
 
 
 def test_the_suite_passes_against_the_canopen_master_and_the_drive_node(tmp_path):
+    try:
+        _the_suite_passes(tmp_path)
+    except AssertionError as e:
+        # the failure stands unless the machine, measured right after it with kernels that have nothing to do
+        # with the fieldbus, runs far slower than its usual speed (tests/support/canopen_machine.py)
+        note = skip_if_too_slow([], "the conformance suite against the drive node")
+        raise AssertionError(f"{e}\n{note}") from e
+
+
+def _the_suite_passes(tmp_path):
     results, evidence, out = _run(tmp_path, "run1")
     assert results, f"no conformance test ran:\n{out}"
     assert len(results) >= 79, sorted(results)

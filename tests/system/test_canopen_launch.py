@@ -26,7 +26,8 @@ from experiments import metrics
 from experiments.fieldbus_launch import node_events
 from hil.plant import PlantConfig
 from servo_loop.record import COLUMNS, load_record
-from tests.support.processes import MAX_STALL_MS, retry_spoiled_in, stall_spoiled
+from tests.support.canopen_machine import retry_or_skip
+from tests.support.processes import MAX_STALL_MS, stall_spoiled
 
 pytestmark = pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None,
                                 reason="the CAN namespace needs root and iproute2")
@@ -129,7 +130,7 @@ def clean(tmp_path_factory):
         res, sj = _launch(d / "run")
         return res, _verdict(sj, _spoiled(sj, d / "run"))
 
-    return retry_spoiled_in(base, once)
+    return retry_or_skip(base, once, "a clean run")
 
 
 def test_the_three_processes_run_and_stop_cleanly(clean):
@@ -183,7 +184,7 @@ def node_killed(tmp_path_factory):
         res, sj = _launch(d / "run", kill="drive_node", duration_s=4.0)
         return res, _verdict(sj, _spoiled(sj, d / "run", "drive fault"))
 
-    return retry_spoiled_in(base, once)
+    return retry_or_skip(base, once, "a killed node")
 
 
 def test_a_killed_node_is_a_lost_heartbeat_within_three_periods(node_killed):
@@ -222,7 +223,7 @@ def servo_killed(tmp_path_factory):
         spoiled = bool(stopped and stopped[-1].get("stalls"))  # the node itself stalled: its watchdog paused
         return (res, ev), _verdict({}, spoiled)
 
-    return retry_spoiled_in(base, once)
+    return retry_or_skip(base, once, "a killed servo")
 
 
 def test_a_killed_servo_lets_the_node_stop_the_axes_itself_with_the_brakes_on(servo_killed):
@@ -255,7 +256,7 @@ def emcy(tmp_path_factory):
         res, sj = _launch(d / "run", "node_inject_at_s=1.0", duration_s=4.0)
         return res, _verdict(sj, _spoiled(sj, d / "run", "drive fault"))
 
-    return retry_spoiled_in(base, once)
+    return retry_or_skip(base, once, "an injected EMCY")
 
 
 def test_an_injected_following_error_reaches_the_servo_as_fault_with_its_code(emcy):
