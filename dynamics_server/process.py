@@ -88,15 +88,9 @@ class ServerConfig:
         boolean("--no-auth", self.no_auth)
         if self.run_id is not None:
             integer("--run-id", self.run_id, 0, 2 ** 64 - 1)
-        if self.auth_file is not None:  # its format and its owner-only modes, before anything starts
-            from protocol.credentials import load_credentials
+        from protocol.credentials import check_auth_options
 
-            load_credentials(self.auth_file, "--auth-file")
-        if self.auth_file is None and not self.no_auth:
-            raise OptionError("--auth-file", None, "the server needs the run's credentials file (spm credentials DIR "
-                                                   "makes one; spm launch passes its own), or --no-auth")
-        if self.auth_file is not None and self.no_auth:
-            raise OptionError("--no-auth", True, "contradicts --auth-file: give one of them")
+        check_auth_options(self.auth_file, self.no_auth, "the server", "--auth-file", "--no-auth", "--no-auth")
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=1)

@@ -106,13 +106,9 @@ def _default_home() -> np.ndarray:
 # The paper's Figures 4-7
 
 
-PAPER_FIGURES = ("fig4", "fig5", "fig6", "fig7")
-TIMING_FIGURES = ("loop_timing", "staleness", "stage_times")
-
-
 def paper_figures(runs: dict[str, dict], out_dir: Path, s0_mps: float, applied_xy: np.ndarray | None,
                   leg: int = 1, *, home: np.ndarray | None = None,
-                  peak_force_n: float = PEAK_FORCE_N, only=None) -> list[Path]:
+                  peak_force_n: float = PEAK_FORCE_N) -> list[Path]:
     """Write the paper's Figures 4-7 for every run in ``runs`` (controller name -> columns).
 
     ``applied_xy`` is the (n, 2) horizontal force on the upper body (N) against which the
@@ -122,12 +118,10 @@ def paper_figures(runs: dict[str, dict], out_dir: Path, s0_mps: float, applied_x
     of the command drawn in Fig. 4, which the paper's trajectory (21) gives as offsets.
     Without ``applied_xy`` Fig. 7 shows the estimate alone. Bad input (no run, a leg outside
     1..6, an ``applied_xy`` not matching the runs) raises ValueError before anything is written.
-    ``only``: the names of ``PAPER_FIGURES`` to draw (default all). Returns the paths written,
-    in figure order.
+    Returns the paths written, in figure order.
     """
     if not runs:
         raise ValueError("paper_figures needs at least one run")
-    want = set(PAPER_FIGURES if only is None else only)
     if not 1 <= int(leg) <= 6:
         raise ValueError(f"leg must be 1..6, got {leg!r}")
     leg = int(leg)
@@ -144,33 +138,15 @@ def paper_figures(runs: dict[str, dict], out_dir: Path, s0_mps: float, applied_x
                                  f"{np.asarray(runs[n]['t_s']).size} ticks")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    paths = []
-    if "fig4" in want:
-        paths.append(_fig4(runs, names, styles, out_dir / "fig4_tracking_errors.png", home))
-    if "fig5" in want:
-        paths.append(_fig5(runs, names, styles, out_dir / "fig5_sliding_functions.png", s0_mps, leg))
-    if "fig6" in want:
-        paths.append(_fig6(runs, names, styles, out_dir / "fig6_control_forces.png", leg, peak_force_n))
-    p7 = _fig7(runs, names, styles, out_dir / "fig7_disturbance.png", applied_xy) if "fig7" in want else None
+    paths = [
+        _fig4(runs, names, styles, out_dir / "fig4_tracking_errors.png", home),
+        _fig5(runs, names, styles, out_dir / "fig5_sliding_functions.png", s0_mps, leg),
+        _fig6(runs, names, styles, out_dir / "fig6_control_forces.png", leg, peak_force_n),
+    ]
+    p7 = _fig7(runs, names, styles, out_dir / "fig7_disturbance.png", applied_xy)
     if p7 is not None:
         paths.append(p7)
     return paths
-
-
-#: The two halves of a run's seven figures, of about equal drawing time (measured 16 December).
-FIGURE_GROUPS = (("fig4", "stage_times"), ("fig5", "fig6", "fig7", "loop_timing", "staleness"))
-
-
-def _draw_group(run_dir: str, group, controller: str, s0_mps: float, applied_xy, title: str, cols=None) -> list:
-    """One process's share of ``run_figures``: the figures named in ``group`` (the record read if not given)."""
-    if cols is None:
-        from servo_loop import record as rec
-
-        cols = rec.load_record(Path(run_dir))
-    out = Path(run_dir) / "plots"
-    paths = paper_figures({controller: cols}, out, s0_mps, applied_xy, only=[g for g in group if g in PAPER_FIGURES])
-    paths += timing_figures(cols, out, title=title, only=[g for g in group if g in TIMING_FIGURES])
-    return [str(p) for p in paths]
 
 
 def run_figures(run_dir: Path, controller: str, s0_mps: float, applied_xy, title: str, cols=None) -> list[Path]:
@@ -181,8 +157,12 @@ def run_figures(run_dir: Path, controller: str, s0_mps: float, applied_xy, title
     (``spawn``) process was slower there, 5.1-5.5 s, its start-up (numpy, matplotlib) costing
     more than it saved; so there is no parallel mode. Returns the paths written.
     """
-    a, b = FIGURE_GROUPS
-    return [Path(p) for p in _draw_group(str(run_dir), a + b, controller, s0_mps, applied_xy, title, cols)]
+    if cols is None:
+        from servo_loop import record as rec
+
+        cols = rec.load_record(Path(run_dir))
+    out = Path(run_dir) / "plots"
+    return paper_figures({controller: cols}, out, s0_mps, applied_xy) + timing_figures(cols, out, title=title)
 
 
 def _fig4(runs, names, styles, path, home) -> Path:
@@ -405,25 +385,16 @@ def _hist_log(ax, a: np.ndarray, unit: str, color: str, bins: int = 80) -> None:
     ax.legend(fontsize=8, loc="upper center")
 
 
-def timing_figures(cols: dict, out_dir: Path, title: str = "", only=None) -> list[Path]:
+def timing_figures(cols: dict, out_dir: Path, title: str = "") -> list[Path]:
     """Write ``loop_timing.png``, ``staleness.png`` and ``stage_times.png`` for one run.
 
     The measured period ``dt_us`` of the first tick (no previous tick, recorded as 0) is left
     out of its histogram. Missing columns are drawn as "no data" rather than failing.
-    ``only``: the names of ``TIMING_FIGURES`` to draw (default all).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     prefix = f"{title}: " if title else ""
-    want = set(TIMING_FIGURES if only is None else only)
-    paths = []
-    if "loop_timing" in want:
-        paths.append(_loop_timing(cols, out_dir, prefix))
-    if "staleness" in want:
-        paths.append(_staleness(cols, out_dir, prefix))
-    if "stage_times" in want:
-        paths.append(_stage_times(cols, out_dir, prefix))
-    return paths
+    return [_loop_timing(cols, out_dir, prefix), _staleness(cols, out_dir, prefix), _stage_times(cols, out_dir, prefix)]
 
 
 def _loop_timing(cols: dict, out_dir: Path, prefix: str) -> Path:

@@ -136,6 +136,7 @@ class DriveNode:
 
         self.cfg = cfg
         self.bus = bus
+        self._abort_option = M.ABORT_FAULT  # 0x6007 until the object dictionary is read (_configure)
         self.params = default_params()
         self.q = self.params.actuator.metres_per_count
         self.network = canopen.Network(bus)  # no notifier: this loop receives and dispatches
@@ -459,7 +460,7 @@ class DriveNode:
     def _master_lost(self, t: int, why: str, code: int) -> None:
         """The axes' own reaction to a lost master (0x6007): 1 fault (quick-stop ramp, brakes), 2 disable
         voltage, 3 quick stop, 0 nothing."""
-        opt = getattr(self, "_abort_option", M.ABORT_FAULT)
+        opt = self._abort_option
         self._sync_lost = self._hb_lost = True  # one master, one reaction: the other watchdog does not repeat it
         self._event("master_lost", why=why, at_ns=int(t), reaction=opt, state=self.sim.state.name,
                     brakes=self.sim.brakes_engaged, sync_count=self.sync_count)

@@ -136,6 +136,24 @@ def load_credentials(path: str | os.PathLike, option: str = "--auth-file") -> Cr
     return Credentials(str(p), str(dict_path), dict(users), tls)
 
 
+def check_auth_options(auth_file, no_auth: bool, who: str, file_param: str, no_auth_param: str,
+                       no_auth_form: str) -> None:
+    """A process's credentials options, before anything starts: the file loaded and checked (format, owner-only
+    modes), or ``no_auth``; not neither, not both.
+
+    ``who``: the process, for the message ("the servo"); ``file_param`` / ``no_auth_param``: how its
+    configuration names the two options ("--auth-file" or "auth_file"); ``no_auth_form``: how to give
+    ``no_auth`` there ("--no-auth" or '"no_auth": true').
+    """
+    if auth_file is not None:
+        load_credentials(auth_file, file_param)
+    if auth_file is None and not no_auth:
+        raise OptionError(file_param, None, f"{who} needs the run's credentials file (spm credentials DIR makes one; "
+                                            f"spm launch passes its own), or {no_auth_form}")
+    if auth_file is not None and no_auth:
+        raise OptionError(no_auth_param, True, f"contradicts {file_param}: give one of them")
+
+
 def role_keys(namespace: str) -> dict[str, list[str]]:
     """The key expressions each role alone may publish on (and declare liveliness tokens on), under ``namespace``."""
     ns = namespace

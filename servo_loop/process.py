@@ -93,15 +93,9 @@ class ServoProcessConfig:
         self.rt_settings()
         if self.auth_file is not None and not isinstance(self.auth_file, str):
             raise OptionError("auth_file", self.auth_file, "must be a file name or null")
-        if self.auth_file is not None:  # its format and its owner-only modes, before anything starts
-            from protocol.credentials import load_credentials
+        from protocol.credentials import check_auth_options
 
-            load_credentials(self.auth_file, "auth_file")
-        if self.auth_file is None and not self.no_auth:
-            raise OptionError("auth_file", None, "the servo needs the run's credentials file (spm credentials DIR "
-                                                 "makes one; spm launch passes its own), or \"no_auth\": true")
-        if self.auth_file is not None and self.no_auth:
-            raise OptionError("no_auth", True, "contradicts auth_file: give one of them")
+        check_auth_options(self.auth_file, self.no_auth, "the servo", "auth_file", "no_auth", '"no_auth": true')
         if self.run_id is not None:
             integer("run_id", self.run_id, 0, 2 ** 64 - 1)
         run_limits.check("--record-every", self.record_every, "record_every")
